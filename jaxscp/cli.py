@@ -1,0 +1,60 @@
+"""The `jaxscp` command line."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+RESULTS = Path("results")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="jaxscp", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run a study file into results/<name>/")
+    run.add_argument("study", type=Path)
+    run.add_argument("--results", type=Path, default=RESULTS, help="results root folder")
+    run.add_argument("--samples-csv", action="store_true", help="also write per-sample rows")
+    run.add_argument("--scheduler", help="dask scheduler address, e.g. tcp://HOST:PORT")
+    run.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    bench = sub.add_parser("bench", help="measure throughput into results/bench/bench.csv")
+    bench.add_argument("--results", type=Path, default=RESULTS)
+    bench.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxscp.config import ConfigError
+    from jaxscp.scp import ScpError
+    from jaxscp.study import RunOptions, StudyFailed, load_study, run_study
+
+    try:
+        if args.command == "run":
+            study = load_study(args.study)
+            options = RunOptions(
+                samples_csv=args.samples_csv,
+                scheduler=args.scheduler,
+                progress=not args.no_progress,
+            )
+            folder = run_study(study, args.results, options)
+            print(f"wrote {folder}")
+        elif args.command == "bench":
+            from jaxscp.bench import run_bench
+
+            folder = run_bench(args.results, quick=args.quick)
+            print(f"wrote {folder}")
+    except (ConfigError, StudyFailed, ScpError) as err:
+        print(f"jaxscp: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
