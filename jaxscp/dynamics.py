@@ -74,7 +74,7 @@ def _van_loan(A: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray, np.nda
 
 
 def foh_map(scenario: Scenario, tau: float | None = None, ramp: float | None = None) -> FohMap:
-    """Exact FOH map over [0, tau] (default dt) with the control ramp spanning `ramp` (default tau)."""
+    """Exact FOH map over [0, tau] (default dt), the control ramp spanning `ramp` (default tau)."""
     tau = scenario.dt if tau is None else float(tau)
     ramp = tau if ramp is None else float(ramp)
     A_c, B_c, g = continuous_matrices(scenario)
