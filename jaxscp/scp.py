@@ -43,6 +43,7 @@ class Segment:
     walls: tuple[HalfSpace, ...] = ()
     u_init: np.ndarray | None = None  # (3,), N, fixed first control; None leaves it free
     u_final: np.ndarray | None = None  # (3,), N, fixed last control
+    terminal: str | None = None  # "hard" or "soft"; None takes ScpConfig.terminal
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -103,6 +104,7 @@ class ConvexSubproblem:
         n_walls: int,
         fix_u_init: bool,
         fix_u_final: bool,
+        terminal: str,
     ):
         self.scenario, self.config, self.n_intervals = scenario, config, n_intervals
         N, K, J = n_intervals, n_intervals + 1, len(scenario.obstacles)
@@ -169,7 +171,7 @@ class ConvexSubproblem:
             X >= np.array(scenario.x_min),
             X <= np.array(scenario.x_max),
         ]
-        if c.terminal == "hard":
+        if terminal == "hard":
             cons.append(X[N] == self.x_final)
         if self.u_init is not None:
             cons.append(U[0] == self.u_init)
@@ -328,6 +330,7 @@ class ScpEngine:
             len(segment.walls),
             segment.u_init is not None,
             segment.u_final is not None,
+            segment.terminal,
         )
         sub.set_segment(segment)
         ref = guess if guess is not None else straight_line(segment, self.scenario)

@@ -28,13 +28,18 @@ from jaxscp.config import (
     scenario_from_mapping,
     to_mapping,
 )
+from jaxscp.lqr import LqrConfig
 from jaxscp.scp import ScpEngine, ScpResult, Segment
 from jaxscp.trajectory import Trajectory
 
 log = logging.getLogger("jaxscp")
 
 # Optional study sections, run in this order: table name -> module with CONFIG, validate, run.
-SECTIONS: dict[str, str] = {}
+SECTIONS: dict[str, str] = {
+    "strategies": "jaxscp.strategies.section",
+    "funnel": "jaxscp.funnel.section",
+    "montecarlo": "jaxscp.montecarlo.section",
+}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -44,6 +49,7 @@ class Study:
     name: str
     scenario: Scenario
     scp: ScpConfig
+    lqr: LqrConfig = field(default_factory=LqrConfig)
     sections: Mapping[str, Any] = field(default_factory=dict)  # table name -> section config
     source: Path | None = None
 
@@ -52,6 +58,7 @@ class Study:
             "name": self.name,
             "scenario": to_mapping(self.scenario),
             "scp": to_mapping(self.scp),
+            "lqr": to_mapping(self.lqr),
             **{k: to_mapping(v) for k, v in self.sections.items()},
         }
 
@@ -84,7 +91,7 @@ def section_module(name: str):
 
 def study_from_mapping(data: Mapping[str, Any], source: Path | None = None) -> Study:
     data = dict(data)
-    known = {"name", "scenario", "scp", *SECTIONS}
+    known = {"name", "scenario", "scp", "lqr", *SECTIONS}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{unknown[0]}: unknown key (known: {', '.join(sorted(known))})")
@@ -95,6 +102,7 @@ def study_from_mapping(data: Mapping[str, Any], source: Path | None = None) -> S
         raise ConfigError("name: missing study name")
     scenario = scenario_from_mapping(data["scenario"])
     scp = from_mapping(ScpConfig, data.get("scp", {}), "scp")
+    lqr = from_mapping(LqrConfig, data.get("lqr", {}), "lqr")
     sections = {}
     for key in SECTIONS:
         if key in data:
@@ -102,7 +110,7 @@ def study_from_mapping(data: Mapping[str, Any], source: Path | None = None) -> S
             cfg = from_mapping(module.CONFIG, data[key], key)
             module.validate(cfg, scenario)
             sections[key] = cfg
-    return Study(name=name, scenario=scenario, scp=scp, sections=sections, source=source)
+    return Study(name=name, scenario=scenario, scp=scp, lqr=lqr, sections=sections, source=source)
 
 
 def load_study(path: Path) -> Study:
