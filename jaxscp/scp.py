@@ -316,8 +316,10 @@ class ScpEngine:
         n_walls: int = 0,
         fix_u_init: bool = False,
         fix_u_final: bool = False,
+        terminal: str | None = None,
     ) -> ConvexSubproblem:
-        key = (n_intervals, n_walls, fix_u_init, fix_u_final)
+        """The cached subproblem for this structure (terminal None: ScpConfig.terminal)."""
+        key = (n_intervals, n_walls, fix_u_init, fix_u_final, terminal or self.config.terminal)
         if key not in self._problems:
             self._problems[key] = ConvexSubproblem(self.scenario, self.config, *key)
         return self._problems[key]
