@@ -59,7 +59,8 @@ class ScpIteration:
 
 @dataclass(frozen=True, kw_only=True)
 class ScpResult:
-    """Outcome of an SCP run. `status` is 'converged', 'max_iterations' or 'solver_failed'."""
+    """Outcome of an SCP run. `status` is 'converged', 'solved' (a single subproblem),
+    'max_iterations' or 'solver_failed'."""
 
     trajectory: Trajectory | None
     history: tuple[ScpIteration, ...]
@@ -71,6 +72,10 @@ class ScpResult:
         return self.status == "converged"
 
     @property
+    def ok(self) -> bool:
+        return self.status in ("converged", "solved")
+
+    @property
     def solve_s(self) -> float:
         return float(sum(it.solve_s for it in self.history))
 
@@ -79,7 +84,7 @@ class ScpResult:
         return pd.DataFrame([dataclasses.asdict(it) for it in self.history], columns=columns)
 
     def raise_for_status(self) -> ScpResult:
-        if not self.converged:
+        if not self.ok:
             raise ScpError(self.message)
         return self
 
@@ -324,9 +329,8 @@ class ScpEngine:
             self._problems[key] = ConvexSubproblem(self.scenario, self.config, *key)
         return self._problems[key]
 
-    def solve(self, segment: Segment, guess: Trajectory | None = None) -> ScpResult:
-        """Iterate convex subproblems from `guess` (default: straight line) to convergence."""
-        cfg = self.config
+    def subproblem_for(self, segment: Segment) -> ConvexSubproblem:
+        """The cached subproblem matching `segment`'s structure, its data set from `segment`."""
         sub = self.subproblem(
             segment.n_intervals,
             len(segment.walls),
@@ -335,10 +339,26 @@ class ScpEngine:
             segment.terminal,
         )
         sub.set_segment(segment)
+        return sub
+
+    def solve_once(self, segment: Segment, reference: Trajectory) -> ScpResult:
+        """One convex subproblem linearised about `reference` (tracking-style replanning)."""
+        sub = self.subproblem_for(segment)
+        return self._iterate(sub, segment, reference, max_iterations=1)
+
+    def solve(self, segment: Segment, guess: Trajectory | None = None) -> ScpResult:
+        """Iterate convex subproblems from `guess` (default: straight line) to convergence."""
+        sub = self.subproblem_for(segment)
         ref = guess if guess is not None else straight_line(segment, self.scenario)
+        return self._iterate(sub, segment, ref, self.config.max_iterations)
+
+    def _iterate(
+        self, sub: ConvexSubproblem, segment: Segment, ref: Trajectory, max_iterations: int
+    ) -> ScpResult:
+        cfg = self.config
         t = segment.t0 + self.scenario.dt * np.arange(segment.n_intervals + 1)
         history: list[ScpIteration] = []
-        for i in range(1, cfg.max_iterations + 1):
+        for i in range(1, max_iterations + 1):
             sub.x_ref.value = np.asarray(ref.x, dtype=float)
             sub.u_ref.value = np.asarray(ref.u, dtype=float)
             sub.linearize_obstacles(ref, segment)
@@ -378,6 +398,8 @@ class ScpEngine:
                 )
             )
             ref = new
+            if max_iterations == 1:
+                return ScpResult(trajectory=ref, history=tuple(history), status="solved")
             if converged(history, cfg):
                 return ScpResult(trajectory=ref, history=tuple(history), status="converged")
         return ScpResult(
