@@ -211,7 +211,7 @@ class ScpConfig:
 
     solver: typing.Literal["CLARABEL", "ECOS"] = "CLARABEL"
     obstacle_linearization: typing.Literal["signed_distance", "barrier"] = "signed_distance"
-    w_trust: float = 0.1  # weight of ||x - x_ref||^2 + ||u - u_ref||^2
+    w_trust: float = 0.01  # weight of ||x - x_ref||^2 + ||u - u_ref||^2
     w_fuel: float = 1.0  # weight of sum_k ||u_k||_2
     w_slack: float = 1.0e4  # weight of sum nu_obs^2
     w_virtual: float = 1.0e4  # weight of ||nu_dyn||_1
@@ -220,7 +220,7 @@ class ScpConfig:
     trust_radius: float = 4.0  # m, l1 bound on each node's position step
     max_iterations: int = 60
     tol_step: float = 1.0e-3  # max_k max(||x_k - x_ref_k||_inf, ||u_k - u_ref_k||_inf)
-    tol_cost: float = 1.0e-5  # relative change of the fuel between two iterations
+    tol_cost: float = 1.0e-7  # relative change of the fuel between two iterations
     tol_virtual: float = 1.0e-6  # ||nu_dyn||_1
     points_per_interval: int = 4  # intermediate obstacle checks strictly inside each interval
     clearance_buffer: float = 0.05  # m added to every radius inside the planner only

@@ -170,7 +170,7 @@ class ConvexSubproblem:
             + U[1:] @ step.B_plus.T
             + self.z
             + nu_dyn,
-            cp.norm(dX[:, :3], 1, axis=1) <= c.trust_radius,
+            cp.norm(dX[1:, :3], 1, axis=1) <= c.trust_radius,  # node 0 is fixed
             U >= np.array(scenario.u_min),
             U <= np.array(scenario.u_max),
             X >= np.array(scenario.x_min),

@@ -1,0 +1,1 @@
+"""Batched convex solves in JAX for the replanning strategies of the Monte Carlo."""

@@ -1,0 +1,279 @@
+"""Solver-independent certificate of a discrete-time funnel.
+
+Closed loop (shared with the simulator): in interval k the force is the nominal FOH ramp plus
+K_k eta_k held over the interval, so eta_{k+1} = (A + B K_k) eta_k + d_k exactly, with (A, B)
+the ZOH map and d_k in the disturbance set D = {sum_i F_i zeta_i : ||zeta_i|| <= 1}.
+
+The certificate never trusts the solver: it recomputes the tightened levels
+s_0 = 1/c_0, s_{k+1} = (alpha - lambda) s_k + lambda and checks, with the gains fixed, that
+  * sup over eta in {eta' Q_k^-1 eta <= s_k}, d in D of V_{k+1}(eta+) <= s_{k+1} (exact
+    S-lemma value of a trust-region maximisation; vertices of D when every channel is 1-D,
+    otherwise the sound S-procedure bound);
+  * the position projection s_k Q_k,pp keeps its exact distance from every sphere centre
+    >= the radius, at the nodes and at intermediate points of each interval (there the set is
+    the image of E_k plus the position part of the wind so far);
+  * the worst-case control over E_k at both ends of the FOH ramp stays in the actuator limits.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import scipy.optimize
+
+from jaxscp.config import Scenario
+from jaxscp.dynamics import intra_interval_maps, zoh_map
+
+TOL = 1e-9  # relative slack of the ratio checks (floating point only)
+RTOL = 4 * np.finfo(float).eps
+
+
+def trust_region_max(G: np.ndarray, h: np.ndarray) -> float:
+    """max ||G u + h||^2 over ||u|| <= 1, by the exact S-lemma dual (an upper bound for any
+    multiplier, tight at the minimiser): min_{mu >= l_max} mu + h'h + b'(mu I - G'G)^-1 b."""
+    M = G.T @ G
+    b = G.T @ h
+    lam, V = np.linalg.eigh(0.5 * (M + M.T))
+    beta2 = (V.T @ b) ** 2
+    lmax = float(lam[-1])
+    hh = float(h @ h)
+    nb = float(np.sqrt(beta2.sum()))
+    if nb == 0.0:
+        return lmax + hh
+
+    def phi(mu: float) -> float:
+        return float(np.sum(beta2 / (mu - lam) ** 2)) - 1.0
+
+    lo = lmax + 1e-14 * max(1.0, abs(lmax))
+    hi = lmax + nb * (1.0 + 1e-9) + 1e-300
+    while phi(hi) > 0.0:
+        hi = lmax + 2.0 * (hi - lmax)
+    if phi(lo) <= 0.0:  # hard case: the dual is minimised at the spectral boundary
+        mu = lmax
+        keep = lam < lmax - 1e-12 * max(1.0, abs(lmax))
+        rest = float(np.sum(beta2[keep] / (mu - lam[keep])))
+        # terms with lam == lmax have beta ~ 0; bound them at `lo` so the value stays an upper bound
+        rest += float(np.sum(beta2[~keep])) / (lo - lmax)
+        return mu + hh + rest
+    mu = scipy.optimize.brentq(phi, lo, hi, xtol=1e-300, rtol=RTOL, maxiter=500)
+    return float(mu + hh + np.sum(beta2 / (mu - lam)))
+
+
+def point_ellipsoid_distance(p: np.ndarray, center: np.ndarray, M: np.ndarray) -> float:
+    """Exact Euclidean distance from point p to {x : (x - center)' M^-1 (x - center) <= 1}."""
+    a2, V = np.linalg.eigh(0.5 * (M + M.T))
+    return _distance(np.maximum(a2, 1e-300), V.T @ (np.asarray(p, float) - center))
+
+
+def _distance(a2: np.ndarray, y: np.ndarray) -> float:
+    """Distance from y to {x : sum x_i^2 / a2_i <= 1} (principal axes)."""
+    if float(np.sum(y**2 / a2)) <= 1.0:
+        return 0.0
+
+    def g(t: float) -> float:
+        return float(np.sum(a2 * y**2 / (a2 + t) ** 2)) - 1.0
+
+    hi = float(np.linalg.norm(y) * np.sqrt(a2.max())) * (1.0 + 1e-9)  # g(hi) <= 0
+    while g(hi) > 0.0:
+        hi *= 2.0
+    t = scipy.optimize.brentq(g, 0.0, hi, xtol=1e-300, rtol=RTOL, maxiter=500)
+    return float(np.linalg.norm(y - a2 * y / (a2 + t)))
+
+
+def sum_distance(
+    p: np.ndarray, center: np.ndarray, M: np.ndarray, W: np.ndarray, rho: float
+) -> float:
+    """Lower bound on the distance from p to ellipsoid(center, M) + {rho W z : ||z|| <= 1}.
+
+    One-axis W: golden-section search of the convex distance along the segment, minus the
+    Lipschitz bound rho * (final bracket width), so the result never exceeds the exact value
+    and is within ~1e-10 m of it. Several axes: the triangle bound dist(p, E) - rho."""
+    a2, V = np.linalg.eigh(0.5 * (M + M.T))
+    a2 = np.maximum(a2, 1e-300)
+    y0 = V.T @ (np.asarray(p, float) - center)
+    if rho == 0.0:
+        return _distance(a2, y0)
+    if W.shape[1] > 1:
+        return max(0.0, _distance(a2, y0) - rho)
+    w = rho * (V.T @ W[:, 0])
+
+    def f(z: float) -> float:
+        return _distance(a2, y0 - z * w)
+
+    lo, hi = -1.0, 1.0
+    ratio = (np.sqrt(5.0) - 1.0) / 2.0
+    x1, x2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+    f1, f2 = f(x1), f(x2)
+    best = min(f(lo), f(hi), f1, f2)
+    while hi - lo > 1e-10:
+        if f1 <= f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - ratio * (hi - lo)
+            f1 = f(x1)
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + ratio * (hi - lo)
+            f2 = f(x2)
+        best = min(best, f1, f2)
+    return max(0.0, best - float(np.linalg.norm(w)) * (hi - lo))
+
+
+def tightened_levels(c: np.ndarray, alpha: float, lam: float) -> np.ndarray:
+    """s_0 = 1/c_0, s_{k+1} = (alpha - lambda) s_k + lambda."""
+    s = np.empty(len(c))
+    s[0] = 1.0 / c[0]
+    for k in range(len(c) - 1):
+        s[k + 1] = (alpha - lam) * s[k] + lam
+    return s
+
+
+def step_ratio(
+    Acl: np.ndarray, Q0: np.ndarray, s0: float, Q1: np.ndarray, s1: float, channels: list
+) -> float:
+    """sup V_{k+1}(Acl eta + d) / s1 over eta' Q0^-1 eta <= s0 and d in the disturbance set."""
+    L1 = np.linalg.cholesky(np.linalg.inv(0.5 * (Q1 + Q1.T)))  # Q1^-1 = L1 L1'
+    R0 = np.linalg.cholesky(0.5 * (Q0 + Q0.T)) * np.sqrt(s0)  # eta = R0 u, ||u|| <= 1
+    G = L1.T @ Acl @ R0
+    Hs = [L1.T @ F for F in channels]
+    if all(H.shape[1] == 1 for H in Hs):
+        worst = 0.0
+        for signs in itertools.product((-1.0, 1.0), repeat=len(Hs)):
+            h = sum(sg * H[:, 0] for sg, H in zip(signs, Hs)) if Hs else np.zeros(G.shape[0])
+            worst = max(worst, trust_region_max(G, h))
+        return worst / s1
+    # S-procedure: ||[G H] x||^2 <= max_i (||.||^2 / mu_i) over blocks, mu on the simplex
+    blocks = [G, *Hs]
+    sizes = [b.shape[1] for b in blocks]
+    MtM = np.hstack(blocks).T @ np.hstack(blocks)
+
+    def bound(theta: np.ndarray) -> float:
+        mu = np.exp(theta - theta.max())
+        mu = mu / mu.sum()
+        d = np.repeat(1.0 / np.sqrt(mu), sizes)
+        return float(np.linalg.eigvalsh(d[:, None] * MtM * d[None, :])[-1])
+
+    res = scipy.optimize.minimize(bound, np.zeros(len(blocks)), method="Nelder-Mead")
+    return min(bound(np.zeros(len(blocks))), float(res.fun)) / s1
+
+
+@dataclass(frozen=True, kw_only=True)
+class Certificate:
+    """Outcome of the independent re-check; arrays per node (K,) or per interval (N,)."""
+
+    certified: bool
+    levels: np.ndarray  # (K,), tightened s_k: certified set {eta' Q_k^-1 eta <= s_k}
+    step_check: np.ndarray  # (N,), worst V_{k+1}/s_{k+1}; <= 1 when invariant
+    clearance_node: np.ndarray  # (K,), m, exact min distance(sphere centre, E_k,pp) - radius
+    clearance_between: np.ndarray  # (N,), m, same at intermediate points of interval k
+    thrust_margin: np.ndarray  # (N,), N, min over limits of the worst-case slack in interval k
+    failures: tuple[str, ...]  # one line per failed check: step and margin
+
+    def to_dataframe(self) -> pd.DataFrame:
+        N = len(self.step_check)
+        pad = np.append
+        return pd.DataFrame(
+            {
+                "k": np.arange(N + 1),
+                "level": self.levels,
+                "step_check": pad(self.step_check, np.nan),
+                "clearance_node": self.clearance_node,
+                "clearance_between": pad(self.clearance_between, np.nan),
+                "thrust_margin": pad(self.thrust_margin, np.nan),
+            }
+        )
+
+
+def thrust_margins(
+    scenario: Scenario, u0: np.ndarray, u1: np.ndarray, K: np.ndarray, shape: np.ndarray
+) -> float:
+    """Worst-case slack (N) of u + K eta, eta in {eta' shape^-1 eta <= 1}, at both ramp ends."""
+    KQK = K @ shape @ K.T
+    reach = np.sqrt(np.maximum(np.diag(KQK), 0.0))
+    hi, lo = np.array(scenario.u_max), np.array(scenario.u_min)
+    margin = np.inf
+    R = np.linalg.cholesky(0.5 * (shape + shape.T))
+    for u in (u0, u1):
+        margin = min(margin, float(np.min(hi - u - reach)), float(np.min(u - reach - lo)))
+        if scenario.thrust_max is not None:
+            worst = np.sqrt(trust_region_max(K @ R, u))
+            margin = min(margin, scenario.thrust_max - worst)
+    return margin
+
+
+def certify(
+    scenario: Scenario,
+    x_nom: np.ndarray,
+    u_nom: np.ndarray,
+    Q: np.ndarray,
+    c: np.ndarray,
+    gains: np.ndarray,
+    channels: list,
+    alpha: float,
+    lam: float,
+    wind_axes: np.ndarray,
+    between_radius: Callable[[float], float],
+    points_per_interval: int = 8,
+    levels: np.ndarray | None = None,
+) -> Certificate:
+    """Re-check a funnel with its gains fixed (see the module docstring).
+
+    channels: the disturbance matrices F_i (6, m_i) of one interval; wind_axes W (3, m);
+    between_radius(tau) gives the radius of the wind's position displacement after tau;
+    `levels` replaces the tightened levels (to check a funnel's own claimed sets).
+    """
+    N = len(gains)
+    s = tightened_levels(np.asarray(c, float), alpha, lam) if levels is None else levels
+    step = zoh_map(scenario)
+    failures: list[str] = []
+    ratio = np.empty(N)
+    thrust = np.empty(N)
+    for k in range(N):
+        Acl = step.A + step.B @ gains[k]
+        ratio[k] = step_ratio(Acl, Q[k], s[k], Q[k + 1], s[k + 1], channels)
+        if not ratio[k] <= 1.0 + TOL:
+            failures.append(f"invariance at step {k}: ratio {ratio[k]:.6g} > 1")
+        thrust[k] = thrust_margins(scenario, u_nom[k], u_nom[k + 1], gains[k], s[k] * Q[k])
+        if not thrust[k] >= 0.0:
+            failures.append(f"thrust at interval {k}: margin {thrust[k]:.4g} N < 0")
+    centers, radii = scenario.centers, scenario.radii
+    clear_node = np.full(N + 1, np.inf)
+    for k in range(N + 1):
+        M = s[k] * Q[k][:3, :3]
+        for o, r in zip(centers, radii):
+            clear_node[k] = min(clear_node[k], point_ellipsoid_distance(o, x_nom[k, :3], M) - r)
+        if not clear_node[k] >= 0.0:
+            failures.append(f"clearance at node {k}: {clear_node[k]:.4g} m < 0")
+    clear_between = np.full(N, np.inf)
+    if points_per_interval > 0 and len(radii):
+        taus = scenario.dt * np.arange(1, points_per_interval + 1) / (points_per_interval + 1)
+        inner = intra_interval_maps(scenario, taus)
+        zmaps = [zoh_map(scenario, float(t)) for t in taus]
+        for k in range(N):
+            for j, (tau, zm) in enumerate(zip(taus, zmaps)):
+                p_nom = (
+                    inner.A[j] @ x_nom[k]
+                    + inner.B_minus[j] @ u_nom[k]
+                    + inner.B_plus[j] @ u_nom[k + 1]
+                    + inner.z[j]
+                )[:3]
+                Acl = (zm.A + zm.B @ gains[k])[:3]
+                M = s[k] * Acl @ Q[k] @ Acl.T
+                rho = float(between_radius(tau))
+                for o, r in zip(centers, radii):
+                    d = sum_distance(o, p_nom, M, wind_axes, rho) - r
+                    clear_between[k] = min(clear_between[k], d)
+            if not clear_between[k] >= 0.0:
+                failures.append(f"clearance inside interval {k}: {clear_between[k]:.4g} m < 0")
+    return Certificate(
+        certified=not failures,
+        levels=s,
+        step_check=ratio,
+        clearance_node=clear_node,
+        clearance_between=clear_between,
+        thrust_margin=thrust,
+        failures=tuple(failures),
+    )

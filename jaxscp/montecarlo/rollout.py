@@ -1,0 +1,560 @@
+"""Vmapped rollouts: `jax.vmap` over samples of a `lax.scan` over nodes (sub-steps unrolled).
+
+The physics is that of `jaxscp.simulate`: in interval k the force ramps from u_start_k to
+u_end_k (saturated), S sub-steps of h = dt / S with the wind held over each, each propagated
+with the exact FOH sub-step map. The point mass is a double integrator per axis, so the
+sub-step map is a handful of scalars per axis (`Plant`); the kernel is written with scalar
+components, which XLA turns into one fused loop over the batch.
+
+A policy gives the correction added to the nominal ramp from the deviation eta_k = x_k - x_nom_k
+observed at node k. Policies are pytrees with `node_inputs()` (arrays with a leading node axis,
+scanned) and `correction(inputs_k, eta) -> (du_start, du_end)` on scalar components; new
+vmappable strategies register a builder in `POLICIES`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Callable, Iterator, Mapping
+from functools import partial
+from pathlib import Path
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxscp.config import ConfigError, Scenario
+from jaxscp.metrics import GL_NODES, GL_WEIGHTS
+from jaxscp.simulate import substep_maps
+
+log = logging.getLogger("jaxscp")
+Scalars = tuple[jax.Array, ...]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Plant:
+    """One sub-step of the exact FOH map, per axis: p+ = p + pv v + pm ua + pp ub + zp + pw w,
+    v+ = v + vm ua + vp ub + zv + vw w; and the actuator limits."""
+
+    pv: jax.Array  # s
+    pm: jax.Array  # s^2 / kg
+    pp: jax.Array
+    vm: jax.Array  # s / kg
+    vp: jax.Array
+    pw: jax.Array  # wind into position
+    vw: jax.Array  # wind into velocity
+    zp: jax.Array  # (3,), m, gravity
+    zv: jax.Array  # (3,), m/s
+    u_min: jax.Array  # (3,), N
+    u_max: jax.Array  # (3,), N
+    thrust_max: float = dataclasses.field(metadata=dict(static=True))  # N, inf if none
+    n_substeps: int = dataclasses.field(metadata=dict(static=True))
+    dt: float = dataclasses.field(metadata=dict(static=True))  # s
+
+
+def make_plant(scenario: Scenario, n_substeps: int, dtype: Any = jnp.float64) -> Plant:
+    """The scalar sub-step map of `simulate.substep_maps`, checked to have the point-mass form."""
+    m = substep_maps(scenario, n_substeps)
+    A, Bm, Bp, E, z = (np.asarray(a) for a in (m.A, m.B_minus, m.B_plus, m.E, m.z))
+    I3, O3 = np.eye(3), np.zeros((3, 3))
+    pv = A[0, 3]
+    pm, vm, pp, vp, pw, vw = Bm[0, 0], Bm[3, 0], Bp[0, 0], Bp[3, 0], E[0, 0], E[3, 0]
+    expected = (
+        (A, np.block([[I3, pv * I3], [O3, I3]])),
+        (Bm, np.vstack([pm * I3, vm * I3])),
+        (Bp, np.vstack([pp * I3, vp * I3])),
+        (E, np.vstack([pw * I3, vw * I3])),
+    )
+    for got, want in expected:
+        if not np.allclose(got, want, rtol=0, atol=1e-14):
+            raise ValueError("the sub-step map is not a per-axis double integrator")
+    c = partial(jnp.asarray, dtype=dtype)
+    return Plant(
+        pv=c(pv),
+        pm=c(pm),
+        pp=c(pp),
+        vm=c(vm),
+        vp=c(vp),
+        pw=c(pw),
+        vw=c(vw),
+        zp=c(z[:3]),
+        zv=c(z[3:]),
+        u_min=c(scenario.u_min),
+        u_max=c(scenario.u_max),
+        thrust_max=math.inf if scenario.thrust_max is None else float(scenario.thrust_max),
+        n_substeps=n_substeps,
+        dt=scenario.dt,
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Reference:
+    """What a flight is measured against: the nominal it tracks, goal, obstacles, funnel."""
+
+    x_nom: jax.Array  # (K, 6)
+    u_nom: jax.Array  # (K, 3), N
+    x_final: jax.Array  # (6,)
+    centers: jax.Array  # (J, 3), m
+    radii: jax.Array  # (J,), m
+    q_inv: jax.Array  # (K, 6, 6), funnel shape inverse Q_k^-1 (zeros without a funnel)
+    c: jax.Array  # (K,), funnel levels
+
+
+class Policy(Protocol):
+    """A vmappable feedback law on scalar components."""
+
+    def node_inputs(self) -> Any: ...
+
+    def correction(self, inputs: Any, eta: Scalars) -> tuple[Scalars, Scalars]: ...
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class LinearFeedback:
+    """u_start = u_nom_k + G_k eta_k, u_end = u_nom_{k+1} + G_k eta_k (held over interval k)."""
+
+    gains: jax.Array  # (N, 3, 6)
+
+    def node_inputs(self) -> jax.Array:
+        return self.gains
+
+    def correction(self, G: jax.Array, eta: Scalars) -> tuple[Scalars, Scalars]:
+        du = tuple(sum(G[a, b] * eta[b] for b in range(6)) for a in range(3))
+        return du, du
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SampleMetrics:
+    """Per-sample metrics of simulated flights (leading sample axis in a batch)."""
+
+    fuel: jax.Array  # N, sum_{k<N} ||u_start_k||
+    fuel_integral: jax.Array  # N s, int ||u(t)|| dt
+    node_violation: jax.Array  # m, sum over nodes and spheres of the penetration depth
+    min_clearance_node: jax.Array  # m
+    min_clearance_path: jax.Array  # m, at every sub-step end and node
+    collided: jax.Array  # bool, path clearance < 0
+    terminal_error: jax.Array  # ||x_N - x_f||_2
+    max_thrust: jax.Array  # N
+    saturated: jax.Array  # bool, any force clipped by the actuator limits
+    ratio_max: jax.Array  # max_k c_k eta_k^T Q_k^-1 eta_k (0 without a funnel)
+    ratio_peak_node: jax.Array  # int, node of ratio_max
+
+    def to_numpy(self) -> dict[str, np.ndarray]:
+        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+def _saturate(u: Scalars, plant: Plant) -> tuple[Scalars, jax.Array]:
+    """Clip to the box and the norm bound, as `simulate.saturate`."""
+    c = tuple(jnp.clip(u[i], plant.u_min[i], plant.u_max[i]) for i in range(3))
+    if math.isfinite(plant.thrust_max):
+        norm = jnp.sqrt(c[0] ** 2 + c[1] ** 2 + c[2] ** 2)
+        scale = jnp.minimum(1.0, plant.thrust_max / jnp.maximum(norm, 1e-300))
+        c = tuple(ci * scale for ci in c)
+    sat = (jnp.abs(c[0] - u[0]) > 1e-12) | (jnp.abs(c[1] - u[1]) > 1e-12)
+    return c, sat | (jnp.abs(c[2] - u[2]) > 1e-12)
+
+
+def _dist2(p: Scalars, ref: Reference) -> list[jax.Array]:
+    J = ref.radii.shape[0]
+    return [sum((p[i] - ref.centers[j, i]) ** 2 for i in range(3)) for j in range(J)]
+
+
+def _ratio(q_inv: jax.Array, c: jax.Array, eta: Scalars) -> jax.Array:
+    diag = sum(q_inv[a, a] * eta[a] ** 2 for a in range(6))
+    off = sum(q_inv[a, b] * eta[a] * eta[b] for a in range(6) for b in range(a + 1, 6))
+    return c * (diag + 2.0 * off)
+
+
+def _norm3(u: Scalars) -> jax.Array:
+    return jnp.sqrt(u[0] ** 2 + u[1] ** 2 + u[2] ** 2)
+
+
+def _coefficients(plant: Plant, pieces: int, dtype: Any) -> dict[str, dict[str, jax.Array]]:
+    """Closed form of the sub-step recursion over one interval: the position and velocity at
+    the end of sub-step j (j = 1..S) as x0 + t v0 + a us + b du + z + M w, per axis, for a
+    ramp us -> us + du and a wind held over `pieces` equal parts of the interval."""
+    S = plant.n_substeps
+    if S % pieces:
+        raise ValueError(f"wind pieces per interval ({pieces}) must divide n_substeps ({S})")
+    j = np.arange(1, S + 1)[:, None]
+    l = np.arange(S)[None, :]
+    mask = (l < j).astype(float)  # (S, S): sub-step l precedes the end of sub-step j
+    lag = plant.pv * (j - 1 - l)  # s, time from the end of sub-step l to the end of j
+    dv_us = plant.vm + plant.vp
+    dv_du = (plant.vm * l + plant.vp * (l + 1)) / S
+    dp_us = plant.pm + plant.pp
+    dp_du = (plant.pm * l + plant.pp * (l + 1)) / S
+    group = np.kron(np.eye(pieces), np.ones((S // pieces, 1)))  # (S, pieces)
+
+    def rows(a):
+        return jnp.sum(mask * a, axis=-1)
+
+    p = dict(
+        x=jnp.ones(S),
+        v=plant.pv * j[:, 0],
+        us=rows(dp_us + lag * dv_us),
+        du=rows(dp_du + lag * dv_du),
+        z=rows(plant.zp[:, None, None] + lag * plant.zv[:, None, None]).T,  # (S, 3)
+        w=(mask * (plant.pw + lag * plant.vw)) @ group,  # (S, pieces)
+    )
+    v = dict(
+        x=jnp.zeros(S),
+        v=jnp.ones(S),
+        us=rows(dv_us + 0 * lag),
+        du=rows(dv_du + 0 * lag),
+        z=(mask.sum(axis=1)[None, :] * plant.zv[:, None]).T,
+        w=(mask * plant.vw) @ group,
+    )
+    v_end = {k: a[-1:] for k, a in v.items()}
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype), dict(p=p, v=v, v_end=v_end))
+
+
+def _affine(c, x0, v0, us, du, w, i):
+    """One axis of the closed form: vectors over the sub-steps (or the last one)."""
+    out = c["x"] * x0 + c["v"] * v0 + c["us"] * us + c["du"] * du + c["z"][:, i]
+    for q in range(w.shape[0]):
+        out = out + c["w"][:, q] * w[q]
+    return out
+
+
+def fly(
+    plant: Plant,
+    ref: Reference,
+    policy: Policy,
+    wind: jax.Array,
+    eta0: jax.Array,
+    with_ratio: bool = False,
+    record: bool = False,
+) -> SampleMetrics | tuple[SampleMetrics, dict[str, jax.Array]]:
+    """One flight: wind (N, S, 3), initial deviation eta0 (6,). With `record`, also the states
+    at every sub-step end (N, S, 6) and the saturated ramps u_start, u_end (N, 3)."""
+    S, J = plant.n_substeps, ref.radii.shape[0]
+    b = ()
+    co = _coefficients(plant, wind.shape[1], wind.dtype)
+    x0 = tuple(ref.x_nom[0, i] + eta0[i] for i in range(6))
+    zero = jnp.zeros(b, wind.dtype)
+    d0 = _dist2(x0[:3], ref)
+    carry0 = dict(
+        x=x0,
+        path_d2=tuple(d0),
+        node_d2=tuple(d0),
+        node_violation=zero,
+        fuel=zero,
+        fuel_integral=zero,
+        max_thrust=zero,
+        saturated=jnp.zeros(b, bool),
+        ratio_max=jnp.full(b, -jnp.inf, wind.dtype) if with_ratio else zero,
+        ratio_peak_node=jnp.zeros(b, jnp.int32),
+    )
+
+    def node_step(carry, xs):
+        k, x_nom, ua_nom, ub_nom, pol_in, w, q_inv, c = xs
+        x = carry["x"]
+        eta = tuple(x[i] - x_nom[i] for i in range(6))
+        out = dict(carry)
+        d2 = _dist2(x[:3], ref)
+        out["node_d2"] = tuple(jnp.minimum(a, b) for a, b in zip(carry["node_d2"], d2))
+        out["node_violation"] = carry["node_violation"] + sum(
+            jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
+        )
+        if with_ratio:
+            r = _ratio(q_inv, c, eta)
+            worse = r > carry["ratio_max"]
+            out["ratio_max"] = jnp.where(worse, r, carry["ratio_max"])
+            out["ratio_peak_node"] = jnp.where(worse, k, carry["ratio_peak_node"])
+        du_a, du_b = policy.correction(pol_in, eta)
+        us, sat_a = _saturate(tuple(ua_nom[i] + du_a[i] for i in range(3)), plant)
+        ue, sat_b = _saturate(tuple(ub_nom[i] + du_b[i] for i in range(3)), plant)
+        out["saturated"] = carry["saturated"] | sat_a | sat_b
+        out["fuel"] = carry["fuel"] + _norm3(us)
+        gl = sum(
+            float(wg) * _norm3(tuple(us[i] + float(sg) * (ue[i] - us[i]) for i in range(3)))
+            for sg, wg in zip(GL_NODES, GL_WEIGHTS)
+        )
+        out["fuel_integral"] = carry["fuel_integral"] + plant.dt * gl
+        out["max_thrust"] = jnp.maximum(carry["max_thrust"], jnp.maximum(_norm3(us), _norm3(ue)))
+        du = tuple(ue[i] - us[i] for i in range(3))
+        x0 = x
+        p = [_affine(co["p"], x0[i], x0[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
+        d2 = _dist2(p, ref)
+        out["path_d2"] = tuple(
+            jnp.minimum(a, jnp.min(b, axis=-1)) for a, b in zip(carry["path_d2"], d2)
+        )
+        if record:
+            v = [_affine(co["v"], x0[i], x0[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
+            states = jnp.stack(p + v, axis=-1)
+        else:
+            v = [_affine(co["v_end"], x0[i], x0[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
+            states = None
+        out["x"] = tuple(pi[..., -1] for pi in p) + tuple(vi[..., -1] for vi in v)
+        ys = (states, jnp.stack(us), jnp.stack(ue)) if record else None
+        return out, ys
+
+    N = ref.x_nom.shape[0] - 1
+    xs = (
+        jnp.arange(N, dtype=jnp.int32),
+        ref.x_nom[:-1],
+        ref.u_nom[:-1],
+        ref.u_nom[1:],
+        policy.node_inputs(),
+        wind,
+        ref.q_inv[:-1],
+        ref.c[:-1],
+    )
+    carry, ys = jax.lax.scan(node_step, carry0, xs)
+    x = carry["x"]
+    d2 = _dist2(x[:3], ref)
+    node_d2 = [jnp.minimum(a, b) for a, b in zip(carry["node_d2"], d2)]
+    node_violation = carry["node_violation"] + sum(
+        jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
+    )
+    ratio_max, peak = carry["ratio_max"], carry["ratio_peak_node"]
+    if with_ratio:
+        r = _ratio(ref.q_inv[N], ref.c[N], tuple(x[i] - ref.x_nom[N, i] for i in range(6)))
+        peak = jnp.where(r > ratio_max, N, peak)
+        ratio_max = jnp.maximum(r, ratio_max)
+    if J:
+        node_clear = jnp.min(
+            jnp.stack([jnp.sqrt(node_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
+        )
+        path_d2 = carry["path_d2"]
+        path_clear = jnp.min(
+            jnp.stack([jnp.sqrt(path_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
+        )
+        path_clear = jnp.minimum(path_clear, node_clear)
+    else:
+        node_clear = path_clear = jnp.full(b, jnp.inf, wind.dtype)
+    metrics = SampleMetrics(
+        fuel=carry["fuel"],
+        fuel_integral=carry["fuel_integral"],
+        node_violation=node_violation,
+        min_clearance_node=node_clear,
+        min_clearance_path=path_clear,
+        collided=path_clear < 0,
+        terminal_error=jnp.sqrt(sum((x[i] - ref.x_final[i]) ** 2 for i in range(6))),
+        max_thrust=carry["max_thrust"],
+        saturated=carry["saturated"],
+        ratio_max=ratio_max,
+        ratio_peak_node=peak,
+    )
+    if not record:
+        return metrics
+    states, us, ue = ys
+    return metrics, dict(states=states, u_start=us, u_end=ue)
+
+
+@partial(jax.jit, static_argnames=("with_ratio", "record"))
+def fly_batch(
+    plant: Plant,
+    ref: Reference,
+    policy: Policy,
+    wind: jax.Array,
+    eta0: jax.Array,
+    with_ratio: bool = False,
+    record: bool = False,
+):
+    """`fly` vmapped over samples: wind (n, N, S, 3), eta0 (n, 6); jitted once per shape."""
+    return jax.vmap(fly, in_axes=(None, None, None, 0, 0, None, None))(
+        plant, ref, policy, wind, eta0, with_ratio, record
+    )
+
+
+def reference(
+    scenario: Scenario,
+    x_nom: Any,
+    u_nom: Any,
+    dtype: Any = jnp.float64,
+    funnel: Funnel | None = None,
+) -> Reference:
+    """A Reference about the nominal (x_nom, u_nom), with the funnel's ellipsoids if given."""
+    K = np.shape(x_nom)[0]
+    if funnel is None:
+        q_inv, c = np.zeros((K, 6, 6)), np.zeros(K)
+    else:
+        q_inv, c = np.linalg.inv(funnel.Q), funnel.c
+    a = partial(jnp.asarray, dtype=dtype)
+    return Reference(
+        x_nom=a(x_nom),
+        u_nom=a(u_nom),
+        x_final=a(scenario.x_final),
+        centers=a(scenario.centers),
+        radii=a(scenario.radii),
+        q_inv=a(q_inv),
+        c=a(c),
+    )
+
+
+# ----------------------------------------------------------------------------- funnels
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Funnel:
+    """A funnel certificate in the `funnel.npz` format: E_k = {eta : eta^T Q_k^-1 eta <= 1/c_k}."""
+
+    x_nom: np.ndarray  # (K, 6)
+    u_nom: np.ndarray  # (K, 3), N
+    Q: np.ndarray  # (K, 6, 6)
+    c: np.ndarray  # (K,)
+    gains: np.ndarray  # (K - 1, 3, 6), u = u_nom + G_k (x - x_nom)
+    F: np.ndarray  # (6, m), disturbance matrix
+    dt: float  # s
+    alpha: float
+    lam: float
+    w_max: float
+    channel: str
+    wind_class: str
+
+
+FUNNEL_ARRAYS = ("x_nom", "u_nom", "Q", "c", "gains", "F")
+FUNNEL_SCALARS = ("dt", "alpha", "lam", "w_max")
+FUNNEL_STRINGS = ("channel", "wind_class")
+
+
+def funnel_to_npz(funnel: Funnel, path: Path) -> None:
+    """Write a funnel in the `funnel.npz` format."""
+    np.savez(
+        path, **{f.name: np.asarray(getattr(funnel, f.name)) for f in dataclasses.fields(funnel)}
+    )
+
+
+def load_funnel(path: Path, scenario: Scenario, field: str = "funnel_file") -> Funnel:
+    """Read and check a `funnel.npz` against the scenario; ConfigError naming `field`."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            raw = {k: data[k] for k in data.files}
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"{field}: cannot read funnel {path} ({err})") from None
+    missing = [k for k in (*FUNNEL_ARRAYS, *FUNNEL_SCALARS, *FUNNEL_STRINGS) if k not in raw]
+    if missing:
+        raise ConfigError(f"{field}: {path} lacks {', '.join(missing)}")
+    K = scenario.n_intervals + 1
+    shapes = dict(x_nom=(K, 6), u_nom=(K, 3), Q=(K, 6, 6), c=(K,), gains=(K - 1, 3, 6))
+    for name, shape in shapes.items():
+        if raw[name].shape != shape:
+            raise ConfigError(
+                f"{field}: {name} has shape {raw[name].shape}, the scenario needs {shape}"
+            )
+    if raw["F"].ndim != 2 or raw["F"].shape[0] != 6:
+        raise ConfigError(f"{field}: F has shape {raw['F'].shape}, expected (6, m)")
+    f = Funnel(
+        **{k: np.asarray(raw[k], dtype=float) for k in FUNNEL_ARRAYS},
+        **{k: float(raw[k]) for k in FUNNEL_SCALARS},
+        **{k: str(raw[k]) for k in FUNNEL_STRINGS},
+    )
+    if not math.isclose(f.dt, scenario.dt, rel_tol=1e-12):
+        raise ConfigError(
+            f"{field}: funnel dt {f.dt} s differs from the scenario's {scenario.dt} s"
+        )
+    if f.channel != scenario.wind_channel:
+        raise ConfigError(
+            f"{field}: funnel channel {f.channel!r} differs from the scenario's "
+            f"{scenario.wind_channel!r}"
+        )
+    if not np.allclose(f.x_nom[0], scenario.x_init, atol=1e-6):
+        raise ConfigError(f"{field}: funnel nominal does not start at the scenario's x_init")
+    if not (np.all(np.isfinite(f.Q)) and np.all(f.c > 0) and np.all(np.isfinite(f.gains))):
+        raise ConfigError(f"{field}: Q, c and gains must be finite with c > 0")
+    if np.any(np.linalg.eigvalsh(0.5 * (f.Q + np.swapaxes(f.Q, 1, 2))) <= 0):
+        raise ConfigError(f"{field}: every Q_k must be positive definite")
+    return f
+
+
+# ----------------------------------------------------------------------------- policies
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PolicySource:
+    """What policy builders may use."""
+
+    scenario: Scenario
+    lqr_gains: np.ndarray  # (N, 3, 6), u = u_nom - K (x - x_nom)
+    funnel: Funnel | None = None
+
+
+def _open_loop(src: PolicySource, dtype: Any) -> LinearFeedback:
+    return LinearFeedback(gains=jnp.zeros((src.scenario.n_intervals, 3, 6), dtype))
+
+
+def _lqr(src: PolicySource, dtype: Any) -> LinearFeedback:
+    return LinearFeedback(gains=-jnp.asarray(src.lqr_gains, dtype))
+
+
+def _funnel(src: PolicySource, dtype: Any) -> LinearFeedback:
+    if src.funnel is None:
+        raise ConfigError("strategies: 'funnel' needs a funnel (funnel_file or a [funnel] table)")
+    return LinearFeedback(gains=jnp.asarray(src.funnel.gains, dtype))
+
+
+# Vmappable strategies: name -> builder(source, dtype) -> Policy. Batched-solver strategies
+# (tracking_scp, tracking_scp_margin) register here once they exist.
+POLICIES: dict[str, Callable[[PolicySource, Any], Policy]] = {
+    "open_loop": _open_loop,
+    "lqr": _lqr,
+    "funnel": _funnel,
+}
+
+
+# ----------------------------------------------------------------------------- chunked runs
+
+
+def chunks(n: int, chunk_size: int) -> Iterator[np.ndarray]:
+    """Sample indices in full chunks (the last one padded past n, so one shape is compiled)."""
+    for start in range(0, n, chunk_size):
+        yield np.arange(start, start + chunk_size)
+
+
+def evaluate(
+    plant: Plant,
+    flights: Mapping[str, tuple[Reference, Policy]],
+    batch: Callable[[np.ndarray], tuple[jax.Array, jax.Array]],
+    n: int,
+    chunk_size: int,
+    with_ratio: bool = False,
+    progress: bool = False,
+    label: str = "",
+) -> dict[str, dict[str, np.ndarray]]:
+    """Fly every strategy through the same n samples, chunk by chunk. `batch(indices)` gives
+    (wind (c, N, S, 3), eta0 (c, 6)); returns per strategy the per-sample metrics (n,)."""
+    from tqdm import tqdm
+
+    parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in flights}
+    chunk_size = min(chunk_size, n)
+    with tqdm(total=n, disable=not progress, desc=label, unit="sample", leave=False) as bar:
+        for idx in chunks(n, chunk_size):
+            wind, eta0 = batch(idx)
+            for name, (ref, policy) in flights.items():
+                metrics = fly_batch(plant, ref, policy, wind, eta0, with_ratio)
+                parts[name].append(metrics.to_numpy())
+            bar.update(min(chunk_size, n - int(idx[0])))
+    return {
+        name: {k: np.concatenate([p[k] for p in ps])[:n] for k in ps[0]}
+        for name, ps in parts.items()
+    }
+
+
+def boundary_deviations(
+    key: jax.Array,
+    indices: jax.Array,
+    Q0: jax.Array,
+    c0: float,
+    boundary_fraction: float,
+) -> jax.Array:
+    """Initial deviations (n, 6) in E_0 = {eta^T Q0^-1 eta <= 1/c0}: on its boundary for a
+    fraction `boundary_fraction`, uniform inside otherwise; sample i from fold_in(key, i)."""
+    L = jnp.linalg.cholesky(Q0) / jnp.sqrt(c0)
+
+    def one(i):
+        kd, kr, kb = jax.random.split(jax.random.fold_in(key, i), 3)
+        z = jax.random.normal(kd, (6,), Q0.dtype)
+        z = z / jnp.linalg.norm(z)
+        r = jax.random.uniform(kr, (), Q0.dtype) ** (1.0 / 6.0)
+        r = jnp.where(jax.random.uniform(kb) < boundary_fraction, 1.0, r)
+        return L @ (r * z)
+
+    return jax.jit(jax.vmap(one))(jnp.asarray(indices))

@@ -1,0 +1,191 @@
+"""The `[strategies]` study section: every strategy flown through the same wind."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from jaxscp.closed_loop import Flight, Strategy, constant_wind, fly
+from jaxscp.config import ConfigError, Scenario
+from jaxscp.lqr import tracking_gains
+from jaxscp.scp import HalfSpace
+from jaxscp.simulate import substep_maps
+from jaxscp.strategies.feedback import Lqr, OpenLoop
+from jaxscp.strategies.replanning import RecedingScp, TrackingScp
+
+log = logging.getLogger("jaxscp")
+
+STRATEGY_NAMES = (
+    "open_loop",
+    "lqr",
+    "receding_scp",
+    "receding_scp_halfspace",
+    "receding_scp_warc",
+    "tracking_scp",
+    "tracking_scp_margin",
+)
+ROW_COLUMNS = (
+    "strategy",
+    "wind",
+    "fuel",
+    "fuel_integral",
+    "node_violation",
+    "min_clearance_node",
+    "min_clearance_path",
+    "collided",
+    "terminal_error",
+    "max_thrust",
+    "saturated",
+    "wall_s",
+    "status",
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class StrategiesConfig:
+    """Which strategies to fly, the wind they meet, and their settings."""
+
+    names: tuple[str, ...] = STRATEGY_NAMES
+    wind: tuple[float, float, float] = (0.0, 1.0, 0.0)  # m/s (drift) or m/s^2 (force)
+    n_substeps: int = 20  # simulator sub-steps per interval
+    tracking_horizon: int = 1  # intervals per tracking subproblem
+    tracking_margin: float = 1.0  # m, added to every radius by tracking_scp_margin
+    wall_normal: tuple[float, float, float] = (0.0, 1.0, 0.0)  # soft wall normal . p <= offset
+    wall_offset: float = 2.0  # m
+
+    def __post_init__(self) -> None:
+        for name in self.names:
+            if name not in STRATEGY_NAMES:
+                raise ConfigError(
+                    f"names: unknown strategy {name!r} (known: {', '.join(STRATEGY_NAMES)})"
+                )
+        if len(set(self.names)) != len(self.names):
+            raise ConfigError("names: a strategy is listed twice")
+        if self.n_substeps < 1:
+            raise ConfigError(f"n_substeps: must be >= 1, got {self.n_substeps}")
+        if self.tracking_horizon < 1:
+            raise ConfigError(f"tracking_horizon: must be >= 1, got {self.tracking_horizon}")
+        if not self.tracking_margin >= 0:
+            raise ConfigError(f"tracking_margin: must be >= 0, got {self.tracking_margin}")
+        if np.linalg.norm(self.wall_normal) == 0:
+            raise ConfigError("wall_normal: must be non-zero")
+
+
+CONFIG = StrategiesConfig
+
+
+def validate(cfg: StrategiesConfig, scenario: Scenario) -> None:
+    if cfg.tracking_horizon > scenario.n_intervals:
+        raise ConfigError(
+            f"strategies.tracking_horizon: {cfg.tracking_horizon} exceeds the "
+            f"{scenario.n_intervals} intervals of the scenario"
+        )
+    if "receding_scp_halfspace" in cfg.names:
+        p0 = np.asarray(scenario.x_init[:3])
+        if float(np.dot(cfg.wall_normal, p0)) > cfg.wall_offset:
+            raise ConfigError(
+                f"strategies.wall_offset: the wall {tuple(cfg.wall_normal)} . p <= "
+                f"{cfg.wall_offset} excludes the start {tuple(p0)}"
+            )
+
+
+def build(name: str, ctx: Any, cfg: StrategiesConfig, gains: np.ndarray) -> Strategy:
+    """The strategy called `name` for the study in `ctx`."""
+    nominal, engine = ctx.nominal, ctx.engine
+    wall = HalfSpace(normal=cfg.wall_normal, offset=cfg.wall_offset)
+    return {
+        "open_loop": lambda: OpenLoop(nominal=nominal),
+        "lqr": lambda: Lqr(nominal=nominal, gains=gains),
+        "receding_scp": lambda: RecedingScp(engine=engine, nominal=nominal),
+        "receding_scp_halfspace": lambda: RecedingScp(
+            engine=engine, nominal=nominal, walls=(wall,), name="receding_scp_halfspace"
+        ),
+        "receding_scp_warc": lambda: RecedingScp(
+            engine=engine, nominal=nominal, warc=True, name="receding_scp_warc"
+        ),
+        "tracking_scp": lambda: TrackingScp(
+            engine=engine, nominal=nominal, horizon=cfg.tracking_horizon
+        ),
+        "tracking_scp_margin": lambda: TrackingScp(
+            engine=engine,
+            nominal=nominal,
+            horizon=cfg.tracking_horizon,
+            margin=cfg.tracking_margin,
+            name="tracking_scp_margin",
+        ),
+    }[name]()
+
+
+def flight_row(name: str, wind_label: str, flight: Flight, scenario: Scenario) -> dict:
+    m = flight.metrics(scenario).to_dict()
+    return {
+        "strategy": name,
+        "wind": wind_label,
+        **m,
+        "saturated": flight.saturated,
+        "wall_s": flight.wall_s,
+        "status": flight.status,
+    }
+
+
+def run(ctx: Any, cfg: StrategiesConfig) -> dict:
+    from jaxscp.plotting import flights_figure
+
+    scenario = ctx.study.scenario
+    maps = substep_maps(scenario, cfg.n_substeps)
+    gains = tracking_gains(scenario, ctx.study.lqr)
+    ctx.shared["lqr_gains"] = gains
+    channel = scenario.wind_channel
+    wind_label = "[" + " ".join(f"{w:g}" for w in cfg.wind) + f"] {channel}"
+    calm = constant_wind(scenario, np.zeros(3), cfg.n_substeps)
+    wind = constant_wind(scenario, np.asarray(cfg.wind), cfg.n_substeps)
+
+    folder = ctx.out_dir / "trajectories"
+    folder.mkdir()
+    flights = {"nominal": fly(OpenLoop(nominal=ctx.nominal), scenario, calm, maps)}
+    rows = [flight_row("nominal", "none", flights["nominal"], scenario)]
+    for name in cfg.names:
+        flight = fly(build(name, ctx, cfg, gains), scenario, wind, maps)
+        flights[name] = flight
+        rows.append(flight_row(name, wind_label, flight, scenario))
+        if flight.status != "ok":
+            log.warning("%s: %s", name, flight.status)
+        log.info(
+            "%s: fuel %.2f, path clearance %.3f m, %.2f s",
+            name,
+            rows[-1]["fuel"],
+            rows[-1]["min_clearance_path"],
+            flight.wall_s,
+        )
+    for name, flight in flights.items():
+        flight.to_dataframe().to_csv(folder / f"{name}.csv", index=False, float_format="%.12g")
+        flight.path_dataframe().to_csv(
+            folder / f"{name}_path.csv", index=False, float_format="%.12g"
+        )
+    table = pd.DataFrame(rows, columns=list(ROW_COLUMNS))
+    table.to_csv(ctx.out_dir / "strategies.csv", index=False, float_format="%.6g")
+
+    figures = ctx.out_dir / "figures"
+    paths = {name: f.path for name, f in flights.items()}
+    flights_figure(
+        scenario, paths, figures / "strategies_xy.png", f"All strategies, wind {wind_label}"
+    )
+    for name in cfg.names:
+        margin = cfg.tracking_margin if name == "tracking_scp_margin" else 0.0
+        flights_figure(
+            scenario,
+            {"nominal (no wind)": flights["nominal"].path, name: flights[name].path},
+            figures / f"strategy_{name}.png",
+            f"{name}, wind {wind_label}",
+            margin=margin,
+        )
+    failures = {r["strategy"]: r["status"] for r in rows if r["status"] != "ok"}
+    return {
+        "wind": wind_label,
+        "wall_s_per_strategy": {r["strategy"]: r["wall_s"] for r in rows},
+        "failures": failures,
+    }

@@ -1,0 +1,122 @@
+"""Bounded wind profiles ||w(t)||_2 <= w_max, sampled in pure JAX from a PRNG key.
+
+A profile holds the wind over each sub-step: shape (N, S, 3) per sample, (n, N, S, 3) for n
+samples. Sample i is drawn from `fold_in(key, i)`, so a sample does not depend on how a batch
+is chunked. Amplitudes lie on the bound for a fraction `extreme_fraction` of the samples (the
+extreme cases) and are uniform in the ball otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+WIND_CLASSES = (
+    "constant",  # one vector for the whole flight
+    "piecewise_interval",  # a new vector every interval
+    "piecewise_substep",  # a new vector every sub-step
+    "bang_bang",  # +a before and -a after a random switch inside each interval
+    "sinusoid",  # a sin(2 pi f t + phi), f in [0.1, 2] Hz
+    "telegraph",  # +-a, sign flips at Poisson rate 1 / s
+    "one_minus_cos",  # one gust a (1 - cos(2 pi (t - t0) / T)) / 2, T in [0.5, 3] s
+)
+AXES = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class WindSpec:
+    """Static description of the profiles to draw (hashable, a jit static argument)."""
+
+    w_max: float  # m/s (drift) or m/s^2 (force)
+    axes: tuple[int, ...] = (0, 1, 2)  # wind axes, e.g. (1,) for y only
+    n_intervals: int
+    n_substeps: int
+    dt: float  # s
+    extreme_fraction: float = 0.5  # share of samples whose amplitude is on the bound
+
+    def __post_init__(self) -> None:
+        if not self.w_max >= 0:
+            raise ValueError(f"w_max: must be >= 0, got {self.w_max}")
+        if not self.axes or any(a not in (0, 1, 2) for a in self.axes):
+            raise ValueError(f"axes: must be a non-empty subset of (0, 1, 2), got {self.axes}")
+        if not 0 <= self.extreme_fraction <= 1:
+            raise ValueError("extreme_fraction: must lie in [0, 1]")
+
+
+def _direction(key: jax.Array, spec: WindSpec, shape: tuple[int, ...] = ()) -> jax.Array:
+    """Unit vectors (*shape, 3) uniform on the sphere of the wind axes."""
+    g = jax.random.normal(key, (*shape, len(spec.axes)))
+    g = g / jnp.linalg.norm(g, axis=-1, keepdims=True)
+    return jnp.zeros((*shape, 3)).at[..., jnp.array(spec.axes)].set(g)
+
+
+def _vector(key: jax.Array, spec: WindSpec, shape: tuple[int, ...] = ()) -> jax.Array:
+    """Vectors (*shape, 3) in the ball of radius w_max: on the bound with probability
+    extreme_fraction, uniform in the ball otherwise."""
+    kd, kr, ke = jax.random.split(key, 3)
+    radius = jax.random.uniform(kr, shape) ** (1.0 / len(spec.axes))
+    radius = jnp.where(jax.random.uniform(ke, shape) < spec.extreme_fraction, 1.0, radius)
+    return spec.w_max * radius[..., None] * _direction(kd, spec, shape)
+
+
+def _times(spec: WindSpec) -> jax.Array:
+    """Sub-step midpoints (N, S), s."""
+    h = spec.dt / spec.n_substeps
+    k = jnp.arange(spec.n_intervals)[:, None]
+    j = jnp.arange(spec.n_substeps)[None, :]
+    return k * spec.dt + (j + 0.5) * h
+
+
+def _one(key: jax.Array, wind_class: str, spec: WindSpec) -> jax.Array:
+    N, S = spec.n_intervals, spec.n_substeps
+    k1, k2, k3 = jax.random.split(key, 3)
+    if wind_class == "constant":
+        w = jnp.broadcast_to(_vector(k1, spec), (N, S, 3))
+    elif wind_class == "piecewise_interval":
+        w = jnp.broadcast_to(_vector(k1, spec, (N,))[:, None, :], (N, S, 3))
+    elif wind_class == "piecewise_substep":
+        w = _vector(k1, spec, (N, S))
+    elif wind_class == "bang_bang":
+        a = spec.w_max * _direction(k1, spec)
+        sign = jnp.where(jax.random.bernoulli(k2, 0.5, (N,)), 1.0, -1.0)
+        switch = jax.random.randint(k3, (N,), 1, max(S, 2))
+        before = jnp.arange(S)[None, :] < switch[:, None]
+        w = (sign[:, None] * jnp.where(before, 1.0, -1.0))[..., None] * a
+    elif wind_class == "sinusoid":
+        f = jax.random.uniform(k2, minval=0.1, maxval=2.0)
+        phase = jax.random.uniform(k3, maxval=2 * jnp.pi)
+        w = jnp.sin(2 * jnp.pi * f * _times(spec) + phase)[..., None] * _vector(k1, spec)
+    elif wind_class == "telegraph":
+        h = spec.dt / S
+        flips = jax.random.bernoulli(k2, 1.0 - jnp.exp(-1.0 * h), (N * S,))
+        start = jax.random.bernoulli(k3, 0.5)
+        parity = (jnp.cumsum(flips) + start) % 2
+        w = jnp.where(parity == 0, 1.0, -1.0).reshape(N, S)[..., None] * _vector(k1, spec)
+    elif wind_class == "one_minus_cos":
+        tf = N * spec.dt
+        T = jax.random.uniform(k2, minval=min(0.5, tf), maxval=min(3.0, tf))
+        t0 = jax.random.uniform(k3) * (tf - T)
+        s = (_times(spec) - t0) / T
+        shape = jnp.where((s >= 0) & (s <= 1), 0.5 * (1 - jnp.cos(2 * jnp.pi * s)), 0.0)
+        w = shape[..., None] * _vector(k1, spec)
+    else:
+        raise ValueError(f"unknown wind class {wind_class!r} (known: {', '.join(WIND_CLASSES)})")
+    # Guard the bound against rounding: scale any vector above w_max back onto the sphere.
+    norm = jnp.linalg.norm(w, axis=-1, keepdims=True)
+    return w * jnp.minimum(1.0, spec.w_max / jnp.maximum(norm, 1e-300))
+
+
+@partial(jax.jit, static_argnames=("wind_class", "spec", "dtype"))
+def sample_wind(
+    key: jax.Array,
+    indices: jax.Array,
+    wind_class: str,
+    spec: WindSpec,
+    dtype: jnp.dtype = jnp.float64,
+) -> jax.Array:
+    """Profiles (n, N, S, 3) for sample numbers `indices` (n,), sample i from fold_in(key, i)."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(indices)
+    return jax.vmap(lambda k: _one(k, wind_class, spec))(keys).astype(dtype)
