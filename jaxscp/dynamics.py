@@ -138,6 +138,14 @@ def intra_interval_maps(scenario: Scenario, taus: np.ndarray) -> FohMap:
     + B_plus u_{k+1} + z (+ E w for a wind constant over the interval).
     """
     maps = [foh_map(scenario, tau=float(t), ramp=scenario.dt) for t in np.atleast_1d(taus)]
+    if not maps:
+        return FohMap(
+            A=np.zeros((0, NX, NX)),
+            B_minus=np.zeros((0, NX, NU)),
+            B_plus=np.zeros((0, NX, NU)),
+            z=np.zeros((0, NX)),
+            E=np.zeros((0, NX, 3)),
+        )
     return FohMap(
         A=np.stack([m.A for m in maps]),
         B_minus=np.stack([m.B_minus for m in maps]),

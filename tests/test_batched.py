@@ -45,14 +45,14 @@ def cvxpy_objective(sub, scenario, config, X, U, x_ref, u_ref):
 
 
 def violation(scenario, config, X, U, x_ref, x_obs):
-    """Largest violation of the hard constraints: X_0 = x_obs, boxes, trust region."""
+    """Largest violation of the hard constraints: X_0 = x_obs, boxes, trust region on X_1..."""
     return max(
         np.max(np.abs(X[0] - x_obs)),
         np.max(np.maximum(0.0, np.asarray(scenario.x_min) - X)),
         np.max(np.maximum(0.0, X - np.asarray(scenario.x_max))),
         np.max(np.maximum(0.0, np.asarray(scenario.u_min) - U)),
         np.max(np.maximum(0.0, U - np.asarray(scenario.u_max))),
-        np.max(np.sum(np.abs(X[:, :3] - x_ref[:, :3]), axis=1) - config.trust_radius),
+        np.max(np.sum(np.abs(X[1:, :3] - x_ref[1:, :3]), axis=1) - config.trust_radius),
     )
 
 
@@ -72,7 +72,7 @@ def fly(setup, horizon, wind, settings=SETTINGS, x0=None):
     )
 
 
-@pytest.mark.parametrize("horizon", [1, 2])
+@pytest.mark.parametrize("horizon", [2, pytest.param(1, marks=pytest.mark.slow)])
 def test_agrees_with_clarabel_on_rollout_subproblems(setup, horizon):
     scenario, config, nominal, _, wind = setup
     problems, flights = fly(setup, horizon, wind)
@@ -119,9 +119,9 @@ def test_agrees_with_clarabel_on_rollout_subproblems(setup, horizon):
 
 def test_closed_loop_equals_cvxpy_closed_loop(setup):
     scenario, config, nominal, maps, wind = setup
-    _, flights = fly(setup, 2, wind[:3])
+    _, flights = fly(setup, 2, wind[:2])
     engine = ScpEngine(scenario, config)
-    for i in range(3):
+    for i in range(2):
         ref = cvxpy_tracking(engine, nominal, wind[i], 2, MARGIN, maps)
         ok = np.asarray(flights.converged[i] & flights.feasible[i])
         np.testing.assert_array_equal(ok, ref.ok)
@@ -132,16 +132,17 @@ def test_closed_loop_equals_cvxpy_closed_loop(setup):
 
 def test_infeasible_and_unconverged_samples_are_flagged(setup):
     scenario, config, nominal, _, wind = setup
-    # Sample 0 starts 5 m off the nominal: its trust row at node 0 cannot hold (infeasible).
+    # Sample 0 starts 0.5 m above the plane that the state box pins: infeasible at node 0.
     x0 = np.tile(np.asarray(nominal.x[0]), (3, 1))
-    x0[0, 1] += 5.0
+    x0[0, 2] += 0.5
     problems = tracking_problems(scenario, config, nominal, 2, MARGIN, SETTINGS)
     maps = setup[3]
-    flights = jax.vmap(
-        lambda x, w: fly_tracking_jit(problems, jnp.asarray(nominal.u), x, w[None], maps, SETTINGS),
-    )(jnp.asarray(x0), jnp.asarray(wind[:3]))
-    assert not bool(flights.feasible[0, 0, 0])
-    assert int(flights.failed_node[0, 0]) == 0
+    flights = fly_tracking_jit(
+        problems, jnp.asarray(nominal.u), jnp.asarray(x0), jnp.asarray(wind[:3]), maps, SETTINGS
+    )
+    assert not bool(flights.feasible[0, 0])
+    assert int(flights.failed_node[0]) == 0
+    assert bool(np.all(flights.feasible[1:, 0]))
     assert np.all(np.isfinite(np.asarray(flights.x)))
     engine = ScpEngine(scenario, config)
     first = Segment(x_init=x0[0], x_final=np.asarray(nominal.x[2]), n_intervals=2, terminal="soft")

@@ -27,7 +27,7 @@ def foundation_toml() -> str:
     Carlo), which other tests cover: the nominal part of the study only."""
     keep, out = True, []
     for line in PAPER.read_text().splitlines():
-        header = re.match(r"^\s*\[+\s*([A-Za-z0-9_]+)", line)
+        header = re.match(r"^\s*\[\[?\s*([A-Za-z_][\w-]*)\s*[\].]", line)
         if header:
             keep = header.group(1) not in SECTIONS
         if keep:
@@ -199,6 +199,7 @@ def paper_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("run")
     study = root / "paper.toml"
     study.write_text(foundation_toml())
+    assert dict(load_study(study).sections) == {}
     results = root / "results"
     rc = main(["run", str(study), "--results", str(results), "--no-progress"])
     assert rc == 0

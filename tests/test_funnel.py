@@ -264,7 +264,9 @@ def test_study_writes_and_fails_cleanly(paper, tmp_path):
     assert (folder / "figures" / "funnel_xy.png").exists()
     assert (folder / "figures" / "funnel_xz.png").exists()
     assert list(pd.read_csv(folder / "funnel.csv").columns)[0] == "k"
-    bad = dataclasses.replace(cfg, init_pos_radius=2.0, bisect_wind=False)
+    with pytest.raises(ConfigError, match="init_pos_radius"):
+        section.validate(dataclasses.replace(cfg, init_pos_radius=2.0), paper.scenario)
+    bad = dataclasses.replace(cfg, w_max=20.0, lambda_grid=1, bisect_wind=False)
     section.validate(bad, paper.scenario)
     with pytest.raises(StudyFailed, match="funnel"):
         run_study(dataclasses.replace(study, name="bad", sections={"funnel": bad}), tmp_path)

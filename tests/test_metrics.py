@@ -67,7 +67,8 @@ def test_fuel_integral_of_a_ramp_along_one_direction():
 
 def test_fuel_integral_of_a_turning_ramp():
     """u(s) = (1 - s) e_x + s e_y: int_0^1 sqrt(2 s^2 - 2 s + 1) ds
-    = 1/2 + sqrt(2)/4 ln(1 + sqrt 2). The norm is not linear here; eight Gauss points get it to ~1e-6."""
+    = 1/2 + sqrt(2)/4 ln(1 + sqrt 2). The norm is not linear here; eight Gauss points get it
+    to ~1e-6."""
     expected = 0.5 + math.sqrt(2) / 4 * math.log(1 + math.sqrt(2))
     u0, u1 = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]])
     assert float(fuel_integral(u0, u1, 1.0)) == pytest.approx(expected, rel=1e-5)
