@@ -177,12 +177,6 @@ def test_nominal_history_satisfies_the_stated_convergence_test(paper, nominal_re
     assert len(frame) == len(h)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="DESIGN 3 asks for convergence when the step size and the virtual control are below "
-    "their tolerances; scp.converged also stops when the fuel's relative change is below "
-    "tol_cost, and the paper nominal stops that way with its last step above tol_step",
-)
 def test_subproblem_without_intermediate_points(paper):
     cfg = dataclasses.replace(paper.scp, points_per_interval=0)
     sub = ConvexSubproblem(paper.scenario, cfg, 20, 0, True, True, "hard")
