@@ -60,7 +60,8 @@ class ScpIteration:
 @dataclass(frozen=True, kw_only=True)
 class ScpResult:
     """Outcome of an SCP run. `status` is 'converged', 'solved' (a single subproblem),
-    'max_iterations' or 'solver_failed'."""
+    'virtual_control' (settled but needing virtual control), 'max_iterations' or
+    'solver_failed'."""
 
     trajectory: Trajectory | None
     history: tuple[ScpIteration, ...]
@@ -122,6 +123,7 @@ class ConvexSubproblem:
 
         X = cp.Variable((K, NX), name="x")
         U = cp.Variable((K, NU), name="u")
+        # Deviation variables keep the trust terms well scaled for ECOS.
         dX = cp.Variable((K, NX), name="dx")
         dU = cp.Variable((K, NU), name="du")
         nu_dyn = cp.Variable((N, NX), name="nu_dyn")
@@ -170,7 +172,7 @@ class ConvexSubproblem:
             + U[1:] @ step.B_plus.T
             + self.z
             + nu_dyn,
-            cp.norm(dX[1:, :3], 1, axis=1) <= c.trust_radius,  # node 0 is fixed
+            cp.norm(dX[1:, :3], 1, axis=1) <= c.trust_radius,  # x_0 is fixed
             U >= np.array(scenario.u_min),
             U <= np.array(scenario.u_max),
             X >= np.array(scenario.x_min),
@@ -275,7 +277,7 @@ class ConvexSubproblem:
         """Solve with the configured solver; returns (status, wall seconds)."""
         t0 = time.perf_counter()
         try:
-            self.problem.solve(solver=self.config.solver)
+            self.problem.solve(solver=self.config.solver, canon_backend=cp.SCIPY_CANON_BACKEND)
         except cp.SolverError as err:
             return f"solver_error: {err}".splitlines()[0], time.perf_counter() - t0
         return str(self.problem.status), time.perf_counter() - t0
@@ -402,6 +404,17 @@ class ScpEngine:
                 return ScpResult(trajectory=ref, history=tuple(history), status="solved")
             if converged(history, cfg):
                 return ScpResult(trajectory=ref, history=tuple(history), status="converged")
+            if step <= cfg.tol_step:  # settled, but only with virtual control
+                return ScpResult(
+                    trajectory=ref,
+                    history=tuple(history),
+                    status="virtual_control",
+                    message=(
+                        f"SCP iteration {i}: settled with virtual control {virtual:.3g} > "
+                        f"{cfg.tol_virtual:g}; the segment cannot meet its dynamics and "
+                        "boundary conditions exactly"
+                    ),
+                )
         return ScpResult(
             trajectory=ref,
             history=tuple(history),

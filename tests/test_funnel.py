@@ -182,6 +182,21 @@ def test_corrupted_funnel_fails(paper, problem, funnel):
     )
     assert not cert.certified
     assert any(f.startswith("invariance at step") for f in cert.failures)
+    # an indefinite Q (what an inaccurate first-order solve can return) is reported, not raised
+    broken = funnel.Q.copy()
+    broken[3] = -broken[3]
+    cert = certify_solution(
+        paper.scenario,
+        cfg,
+        funnel.x_nom,
+        funnel.u_nom,
+        broken,
+        funnel.c_solver,
+        funnel.gains,
+        funnel.lam,
+        funnel.w_max,
+    )
+    assert not cert.certified and "Q_3 not positive definite" in cert.failures[0]
     # a larger wind than the funnel was built for also fails
     cert = certify_solution(
         paper.scenario,
@@ -283,3 +298,12 @@ def test_funnel_study_file(tmp_path):
     folder = run_study(study, tmp_path)
     data = np.load(folder / "funnel.npz")
     assert bool(data["certified"])
+
+
+def test_tube_objective_certifies_tighter(paper, margin_nominal, funnel):
+    x, u = margin_nominal
+    tube = FunnelProblem(paper.scenario, x, u, FunnelConfig(objective="tube", constrain_between=0))
+    outcome = line_search(tube, 1.0, np.array([0.6045]))
+    assert outcome.funnel is not None and outcome.funnel.certified, outcome.reason
+    semi = outcome.funnel.to_dataframe()["pos_semi_axis_max"]
+    assert semi.iloc[1:].max() < funnel.to_dataframe()["pos_semi_axis_max"].iloc[1:].max()

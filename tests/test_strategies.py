@@ -93,6 +93,10 @@ def test_zero_wind_reproduces_the_nominal_flight(paper, nominal, ctx, cfg, gains
     reference = fly(OpenLoop(nominal=nominal), scenario, calm, maps)
     if name == "tracking_scp_margin":
         pytest.skip("the margin deliberately moves the flight off the nominal")
+    if name == "tracking_scp":
+        # One interval ahead the soft-terminal optimum is the nominal itself; longer horizons
+        # trade the terminal weight against fuel.
+        cfg = dataclasses.replace(cfg, tracking_horizon=1)
     flight = fly(section.build(name, ctx, cfg, gains), scenario, calm, maps)
     # Replanning strategies re-solve to the SCP's own stopping tolerance (tol_step, tol_cost).
     atol = 1e-9 if name in ("open_loop", "lqr") else 10 * paper.scp.tol_step

@@ -18,6 +18,7 @@ s_0 = 1/c_0, s_{k+1} = (alpha - lambda) s_k + lambda and checks, with the gains 
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -71,17 +72,19 @@ def point_ellipsoid_distance(p: np.ndarray, center: np.ndarray, M: np.ndarray) -
 
 def _distance(a2: np.ndarray, y: np.ndarray) -> float:
     """Distance from y to {x : sum x_i^2 / a2_i <= 1} (principal axes)."""
-    if float(np.sum(y**2 / a2)) <= 1.0:
+    a, yy = [float(v) for v in a2], [float(v) for v in y]
+    if sum(yi * yi / ai for ai, yi in zip(a, yy)) <= 1.0:
         return 0.0
+    ay2 = [ai * yi * yi for ai, yi in zip(a, yy)]
 
-    def g(t: float) -> float:
-        return float(np.sum(a2 * y**2 / (a2 + t) ** 2)) - 1.0
+    def g(t: float) -> float:  # decreasing in t; its root gives the closest point
+        return sum(c / ((ai + t) * (ai + t)) for c, ai in zip(ay2, a)) - 1.0
 
-    hi = float(np.linalg.norm(y) * np.sqrt(a2.max())) * (1.0 + 1e-9)  # g(hi) <= 0
+    hi = math.sqrt(sum(yi * yi for yi in yy) * max(a)) * (1.0 + 1e-9)  # g(hi) <= 0
     while g(hi) > 0.0:
         hi *= 2.0
     t = scipy.optimize.brentq(g, 0.0, hi, xtol=1e-300, rtol=RTOL, maxiter=500)
-    return float(np.linalg.norm(y - a2 * y / (a2 + t)))
+    return math.sqrt(sum((yi * t / (ai + t)) ** 2 for ai, yi in zip(a, yy)))
 
 
 def sum_distance(
@@ -91,7 +94,7 @@ def sum_distance(
 
     One-axis W: golden-section search of the convex distance along the segment, minus the
     Lipschitz bound rho * (final bracket width), so the result never exceeds the exact value
-    and is within ~1e-10 m of it. Several axes: the triangle bound dist(p, E) - rho."""
+    and is within ~1e-7 rho of it. Several axes: the triangle bound dist(p, E) - rho."""
     a2, V = np.linalg.eigh(0.5 * (M + M.T))
     a2 = np.maximum(a2, 1e-300)
     y0 = V.T @ (np.asarray(p, float) - center)
@@ -109,7 +112,7 @@ def sum_distance(
     x1, x2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
     f1, f2 = f(x1), f(x2)
     best = min(f(lo), f(hi), f1, f2)
-    while hi - lo > 1e-10:
+    while hi - lo > 1e-7:
         if f1 <= f2:
             hi, x2, f2 = x2, x1, f1
             x1 = hi - ratio * (hi - lo)
@@ -120,6 +123,21 @@ def sum_distance(
             f2 = f(x2)
         best = min(best, f1, f2)
     return max(0.0, best - float(np.linalg.norm(w)) * (hi - lo))
+
+
+def min_clearance(
+    centers: np.ndarray, radii: np.ndarray, p: np.ndarray, M: np.ndarray, W: np.ndarray, rho: float
+) -> float:
+    """min_j sum_distance(centre_j, ...) - radius_j, the spheres visited best-bound first (the
+    bound dist(p, centre) - radius - max semi-axis - rho) and pruned once it cannot win."""
+    reach = float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (M + M.T))[-1], 0.0))) + rho
+    bounds = np.linalg.norm(centers - p, axis=1) - radii - reach
+    best = np.inf
+    for j in np.argsort(bounds):
+        if bounds[j] >= best:
+            break
+        best = min(best, sum_distance(centers[j], p, M, W, rho) - radii[j])
+    return best
 
 
 def tightened_levels(c: np.ndarray, alpha: float, lam: float) -> np.ndarray:
@@ -227,8 +245,25 @@ def certify(
     """
     N = len(gains)
     s = tightened_levels(np.asarray(c, float), alpha, lam) if levels is None else levels
+    failures = [
+        f"Q_{k} not positive definite (min eigenvalue {e:.3g})"
+        for k, e in enumerate(np.linalg.eigvalsh(0.5 * (Q + np.swapaxes(Q, 1, 2)))[:, 0])
+        if not e > 0
+    ]
+    if not np.all(np.isfinite(s) & (s > 0)):
+        failures.append("levels not finite and positive")
+    if failures:  # nothing else can be evaluated
+        nan = np.full(N, np.nan)
+        return Certificate(
+            certified=False,
+            levels=s,
+            step_check=np.full(N, np.inf),
+            clearance_node=np.full(N + 1, np.nan),
+            clearance_between=nan,
+            thrust_margin=nan,
+            failures=tuple(failures),
+        )
     step = zoh_map(scenario)
-    failures: list[str] = []
     ratio = np.empty(N)
     thrust = np.empty(N)
     for k in range(N):
@@ -243,8 +278,7 @@ def certify(
     clear_node = np.full(N + 1, np.inf)
     for k in range(N + 1):
         M = s[k] * Q[k][:3, :3]
-        for o, r in zip(centers, radii):
-            clear_node[k] = min(clear_node[k], point_ellipsoid_distance(o, x_nom[k, :3], M) - r)
+        clear_node[k] = min_clearance(centers, radii, x_nom[k, :3], M, wind_axes, 0.0)
         if not clear_node[k] >= 0.0:
             failures.append(f"clearance at node {k}: {clear_node[k]:.4g} m < 0")
     clear_between = np.full(N, np.inf)
@@ -263,9 +297,9 @@ def certify(
                 Acl = (zm.A + zm.B @ gains[k])[:3]
                 M = s[k] * Acl @ Q[k] @ Acl.T
                 rho = float(between_radius(tau))
-                for o, r in zip(centers, radii):
-                    d = sum_distance(o, p_nom, M, wind_axes, rho) - r
-                    clear_between[k] = min(clear_between[k], d)
+                clear_between[k] = min(
+                    clear_between[k], min_clearance(centers, radii, p_nom, M, wind_axes, rho)
+                )
             if not clear_between[k] >= 0.0:
                 failures.append(f"clearance inside interval {k}: {clear_between[k]:.4g} m < 0")
     return Certificate(

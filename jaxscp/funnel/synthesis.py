@@ -274,10 +274,9 @@ class FunnelProblem:
                 objective=np.inf,
                 solve_s=0.0,
             )
-        kwargs = {"solver": self.cfg.solver}
         t0 = time.perf_counter()
         try:
-            self.problem.solve(**kwargs)
+            self.problem.solve(solver=self.cfg.solver)
             status = self.problem.status
         except cp.error.SolverError as err:
             status = f"solver_error ({err})".splitlines()[0]
