@@ -1,9 +1,10 @@
 """Bounded wind profiles ||w(t)||_2 <= w_max, sampled in pure JAX from a PRNG key.
 
-A profile holds the wind over each sub-step: shape (N, S, 3) per sample, (n, N, S, 3) for n
-samples. Sample i is drawn from `fold_in(key, i)`, so a sample does not depend on how a batch
-is chunked. Amplitudes lie on the bound for a fraction `extreme_fraction` of the samples (the
-extreme cases) and are uniform in the ball otherwise.
+A profile holds the wind over P equal parts of each interval: shape (N, P, 3) per sample,
+(n, N, P, 3) for n samples, with P = 1 for the classes constant over an interval and P = S
+(the sub-steps) otherwise. Sample i is drawn from `fold_in(key, i)`, so a sample does not
+depend on how a batch is chunked. Amplitudes lie on the bound for a fraction
+`extreme_fraction` of the samples (the extreme cases) and are uniform in the ball otherwise.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ WIND_CLASSES = (
     "telegraph",  # +-a, sign flips at Poisson rate 1 / s
     "one_minus_cos",  # one gust a (1 - cos(2 pi (t - t0) / T)) / 2, T in [0.5, 3] s
 )
+PER_INTERVAL = ("constant", "piecewise_interval")  # classes held over whole intervals (P = 1)
 AXES = {"x": 0, "y": 1, "z": 2}
 
 
@@ -48,9 +50,15 @@ class WindSpec:
 
 def _direction(key: jax.Array, spec: WindSpec, shape: tuple[int, ...] = ()) -> jax.Array:
     """Unit vectors (*shape, 3) uniform on the sphere of the wind axes."""
-    g = jax.random.normal(key, (*shape, len(spec.axes)))
+    if len(spec.axes) == 1:
+        g = jnp.where(jax.random.bernoulli(key, 0.5, (*shape, 1)), 1.0, -1.0)
+    else:
+        g = jax.random.normal(key, (*shape, len(spec.axes)))
     g = g / jnp.linalg.norm(g, axis=-1, keepdims=True)
-    return jnp.zeros((*shape, 3)).at[..., jnp.array(spec.axes)].set(g)
+    zero = jnp.zeros(shape)
+    return jnp.stack(
+        [g[..., spec.axes.index(a)] if a in spec.axes else zero for a in range(3)], axis=-1
+    )
 
 
 def _vector(key: jax.Array, spec: WindSpec, shape: tuple[int, ...] = ()) -> jax.Array:
@@ -74,9 +82,9 @@ def _one(key: jax.Array, wind_class: str, spec: WindSpec) -> jax.Array:
     N, S = spec.n_intervals, spec.n_substeps
     k1, k2, k3 = jax.random.split(key, 3)
     if wind_class == "constant":
-        w = jnp.broadcast_to(_vector(k1, spec), (N, S, 3))
+        w = jnp.broadcast_to(_vector(k1, spec), (N, 1, 3))
     elif wind_class == "piecewise_interval":
-        w = jnp.broadcast_to(_vector(k1, spec, (N,))[:, None, :], (N, S, 3))
+        w = _vector(k1, spec, (N,))[:, None, :]
     elif wind_class == "piecewise_substep":
         w = _vector(k1, spec, (N, S))
     elif wind_class == "bang_bang":
@@ -93,7 +101,7 @@ def _one(key: jax.Array, wind_class: str, spec: WindSpec) -> jax.Array:
         h = spec.dt / S
         flips = jax.random.bernoulli(k2, 1.0 - jnp.exp(-1.0 * h), (N * S,))
         start = jax.random.bernoulli(k3, 0.5)
-        parity = (jnp.cumsum(flips) + start) % 2
+        parity = (jax.lax.associative_scan(jnp.add, flips.astype(jnp.int32)) + start) % 2
         w = jnp.where(parity == 0, 1.0, -1.0).reshape(N, S)[..., None] * _vector(k1, spec)
     elif wind_class == "one_minus_cos":
         tf = N * spec.dt
@@ -117,6 +125,6 @@ def sample_wind(
     spec: WindSpec,
     dtype: jnp.dtype = jnp.float64,
 ) -> jax.Array:
-    """Profiles (n, N, S, 3) for sample numbers `indices` (n,), sample i from fold_in(key, i)."""
+    """Profiles (n, N, P, 3) for sample numbers `indices` (n,), sample i from fold_in(key, i)."""
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(indices)
     return jax.vmap(lambda k: _one(k, wind_class, spec))(keys).astype(dtype)

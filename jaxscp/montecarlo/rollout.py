@@ -144,6 +144,7 @@ class SampleMetrics:
     saturated: jax.Array  # bool, any force clipped by the actuator limits
     ratio_max: jax.Array  # max_k c_k eta_k^T Q_k^-1 eta_k (0 without a funnel)
     ratio_peak_node: jax.Array  # int, node of ratio_max
+    ratio_max_after_start: jax.Array  # max over k >= 1 (node 0 is fixed by the start)
 
     def to_numpy(self) -> dict[str, np.ndarray]:
         return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -183,13 +184,13 @@ def _coefficients(plant: Plant, pieces: int, dtype: Any) -> dict[str, dict[str, 
     if S % pieces:
         raise ValueError(f"wind pieces per interval ({pieces}) must divide n_substeps ({S})")
     j = np.arange(1, S + 1)[:, None]
-    l = np.arange(S)[None, :]
-    mask = (l < j).astype(float)  # (S, S): sub-step l precedes the end of sub-step j
-    lag = plant.pv * (j - 1 - l)  # s, time from the end of sub-step l to the end of j
+    i = np.arange(S)[None, :]
+    mask = (i < j).astype(float)  # (S, S): sub-step i precedes the end of sub-step j
+    lag = plant.pv * (j - 1 - i)  # s, time from the end of sub-step i to the end of j
     dv_us = plant.vm + plant.vp
-    dv_du = (plant.vm * l + plant.vp * (l + 1)) / S
+    dv_du = (plant.vm * i + plant.vp * (i + 1)) / S
     dp_us = plant.pm + plant.pp
-    dp_du = (plant.pm * l + plant.pp * (l + 1)) / S
+    dp_du = (plant.pm * i + plant.pp * (i + 1)) / S
     group = np.kron(np.eye(pieces), np.ones((S // pieces, 1)))  # (S, pieces)
 
     def rows(a):
@@ -232,17 +233,18 @@ def fly(
     with_ratio: bool = False,
     record: bool = False,
 ) -> SampleMetrics | tuple[SampleMetrics, dict[str, jax.Array]]:
-    """One flight: wind (N, S, 3), initial deviation eta0 (6,). With `record`, also the states
+    """One flight: wind (N, P, 3) held over P equal parts of each interval (P divides S),
+    initial deviation eta0 (6,). With `record`, also the states
     at every sub-step end (N, S, 6) and the saturated ramps u_start, u_end (N, 3)."""
-    S, J = plant.n_substeps, ref.radii.shape[0]
-    b = ()
+    J = ref.radii.shape[0]
+    b = ()  # one sample: scalar carries
     co = _coefficients(plant, wind.shape[1], wind.dtype)
     x0 = tuple(ref.x_nom[0, i] + eta0[i] for i in range(6))
     zero = jnp.zeros(b, wind.dtype)
     d0 = _dist2(x0[:3], ref)
     carry0 = dict(
         x=x0,
-        path_d2=tuple(d0),
+        path_d2=tuple(jnp.full(plant.n_substeps, d, wind.dtype) for d in d0),  # per sub-step
         node_d2=tuple(d0),
         node_violation=zero,
         fuel=zero,
@@ -251,6 +253,7 @@ def fly(
         saturated=jnp.zeros(b, bool),
         ratio_max=jnp.full(b, -jnp.inf, wind.dtype) if with_ratio else zero,
         ratio_peak_node=jnp.zeros(b, jnp.int32),
+        ratio_later=jnp.full(b, -jnp.inf, wind.dtype) if with_ratio else zero,
     )
 
     def node_step(carry, xs):
@@ -268,24 +271,31 @@ def fly(
             worse = r > carry["ratio_max"]
             out["ratio_max"] = jnp.where(worse, r, carry["ratio_max"])
             out["ratio_peak_node"] = jnp.where(worse, k, carry["ratio_peak_node"])
+            later = jnp.where(k > 0, r, -jnp.inf)
+            out["ratio_later"] = jnp.maximum(carry["ratio_later"], later)
         du_a, du_b = policy.correction(pol_in, eta)
         us, sat_a = _saturate(tuple(ua_nom[i] + du_a[i] for i in range(3)), plant)
         ue, sat_b = _saturate(tuple(ub_nom[i] + du_b[i] for i in range(3)), plant)
         out["saturated"] = carry["saturated"] | sat_a | sat_b
-        out["fuel"] = carry["fuel"] + _norm3(us)
+        # ||us + s du||^2 = a + s (2 b + s c) along the ramp, du = ue - us
+        du = tuple(ue[i] - us[i] for i in range(3))
+        qa = us[0] ** 2 + us[1] ** 2 + us[2] ** 2
+        qb = us[0] * du[0] + us[1] * du[1] + us[2] * du[2]
+        qc = du[0] ** 2 + du[1] ** 2 + du[2] ** 2
+        norm_start = jnp.sqrt(qa)
+        norm_end = jnp.sqrt(jnp.maximum(qa + 2.0 * qb + qc, 0.0))
         gl = sum(
-            float(wg) * _norm3(tuple(us[i] + float(sg) * (ue[i] - us[i]) for i in range(3)))
+            float(wg) * jnp.sqrt(jnp.maximum(qa + float(sg) * (2.0 * qb + float(sg) * qc), 0.0))
             for sg, wg in zip(GL_NODES, GL_WEIGHTS)
         )
+        out["fuel"] = carry["fuel"] + norm_start
         out["fuel_integral"] = carry["fuel_integral"] + plant.dt * gl
-        out["max_thrust"] = jnp.maximum(carry["max_thrust"], jnp.maximum(_norm3(us), _norm3(ue)))
-        du = tuple(ue[i] - us[i] for i in range(3))
+        out["max_thrust"] = jnp.maximum(carry["max_thrust"], jnp.maximum(norm_start, norm_end))
         x0 = x
         p = [_affine(co["p"], x0[i], x0[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
         d2 = _dist2(p, ref)
-        out["path_d2"] = tuple(
-            jnp.minimum(a, jnp.min(b, axis=-1)) for a, b in zip(carry["path_d2"], d2)
-        )
+        # running minimum per sub-step index: elementwise, reduced once after the flight
+        out["path_d2"] = tuple(jnp.minimum(a, b) for a, b in zip(carry["path_d2"], d2))
         if record:
             v = [_affine(co["v"], x0[i], x0[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
             states = jnp.stack(p + v, axis=-1)
@@ -314,16 +324,17 @@ def fly(
     node_violation = carry["node_violation"] + sum(
         jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
     )
-    ratio_max, peak = carry["ratio_max"], carry["ratio_peak_node"]
+    ratio_max, peak, later = carry["ratio_max"], carry["ratio_peak_node"], carry["ratio_later"]
     if with_ratio:
         r = _ratio(ref.q_inv[N], ref.c[N], tuple(x[i] - ref.x_nom[N, i] for i in range(6)))
         peak = jnp.where(r > ratio_max, N, peak)
         ratio_max = jnp.maximum(r, ratio_max)
+        later = jnp.maximum(r, later)
     if J:
         node_clear = jnp.min(
             jnp.stack([jnp.sqrt(node_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
         )
-        path_d2 = carry["path_d2"]
+        path_d2 = [jnp.min(d, axis=-1) for d in carry["path_d2"]]
         path_clear = jnp.min(
             jnp.stack([jnp.sqrt(path_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
         )
@@ -342,6 +353,7 @@ def fly(
         saturated=carry["saturated"],
         ratio_max=ratio_max,
         ratio_peak_node=peak,
+        ratio_max_after_start=later,
     )
     if not record:
         return metrics
@@ -359,7 +371,7 @@ def fly_batch(
     with_ratio: bool = False,
     record: bool = False,
 ):
-    """`fly` vmapped over samples: wind (n, N, S, 3), eta0 (n, 6); jitted once per shape."""
+    """`fly` vmapped over samples: wind (n, N, P, 3), eta0 (n, 6); jitted once per shape."""
     return jax.vmap(fly, in_axes=(None, None, None, 0, 0, None, None))(
         plant, ref, policy, wind, eta0, with_ratio, record
     )
@@ -503,41 +515,51 @@ POLICIES: dict[str, Callable[[PolicySource, Any], Policy]] = {
 # ----------------------------------------------------------------------------- chunked runs
 
 
-def chunks(n: int, chunk_size: int) -> Iterator[np.ndarray]:
-    """Sample indices in full chunks (the last one padded past n, so one shape is compiled)."""
-    for start in range(0, n, chunk_size):
-        yield np.arange(start, start + chunk_size)
+def chunks(n: int, chunk_size: int, multiple: int = 1) -> Iterator[np.ndarray]:
+    """Sample indices in ceil(n / chunk_size) equal chunks of a size divisible by `multiple`
+    (the last one padded past n, so one batch shape is compiled)."""
+    count = -(-n // chunk_size)
+    size = -(-n // (count * multiple)) * multiple
+    for start in range(0, n, size):
+        yield np.arange(start, start + size)
 
 
 def evaluate(
     plant: Plant,
-    flights: Mapping[str, tuple[Reference, Policy]],
+    flights: Mapping[str, tuple[Reference, Policy, bool]],
     batch: Callable[[np.ndarray], tuple[jax.Array, jax.Array]],
     n: int,
     chunk_size: int,
-    with_ratio: bool = False,
     progress: bool = False,
     label: str = "",
 ) -> dict[str, dict[str, np.ndarray]]:
-    """Fly every strategy through the same n samples, chunk by chunk. `batch(indices)` gives
-    (wind (c, N, S, 3), eta0 (c, 6)); returns per strategy the per-sample metrics (n,)."""
+    """Fly every strategy (name -> (reference, policy, with_ratio)) through the same n samples,
+    chunk by chunk. `batch(indices)` gives (wind (c, N, P, 3), eta0 (c, 6)); returns per
+    strategy the per-sample metrics (n,)."""
     from tqdm import tqdm
 
     parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in flights}
-    chunk_size = min(chunk_size, n)
+    devices = jax.devices()
+    sharding = None
+    if len(devices) > 1:  # shard the sample axis across the visible devices
+        mesh = jax.sharding.Mesh(np.array(devices), ("samples",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("samples"))
     with tqdm(total=n, disable=not progress, desc=label, unit="sample", leave=False) as bar:
-        for idx in chunks(n, chunk_size):
+        for idx in chunks(n, chunk_size, len(devices)):
             wind, eta0 = batch(idx)
-            for name, (ref, policy) in flights.items():
+            if sharding is not None:
+                wind, eta0 = jax.device_put((wind, eta0), sharding)
+            for name, (ref, policy, with_ratio) in flights.items():
                 metrics = fly_batch(plant, ref, policy, wind, eta0, with_ratio)
                 parts[name].append(metrics.to_numpy())
-            bar.update(min(chunk_size, n - int(idx[0])))
+            bar.update(min(len(idx), n - int(idx[0])))
     return {
         name: {k: np.concatenate([p[k] for p in ps])[:n] for k in ps[0]}
         for name, ps in parts.items()
     }
 
 
+@partial(jax.jit, static_argnames=("boundary_fraction",))
 def boundary_deviations(
     key: jax.Array,
     indices: jax.Array,
@@ -557,4 +579,4 @@ def boundary_deviations(
         r = jnp.where(jax.random.uniform(kb) < boundary_fraction, 1.0, r)
         return L @ (r * z)
 
-    return jax.jit(jax.vmap(one))(jnp.asarray(indices))
+    return jax.vmap(one)(jnp.asarray(indices))

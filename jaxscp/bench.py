@@ -1,0 +1,173 @@
+"""`jaxscp bench`: throughput of the LQR Monte Carlo evaluator against numpy and a Python loop.
+
+All three fly the paper scenario (planar box, y-wind |w| <= 1 m/s, drift) with LQR feedback,
+20 sub-steps per interval and path clearance at every sub-step, in float64, in the same run.
+Wind is sampled beforehand (its rate is a row of its own); JAX times exclude compilation.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from jaxscp.config import Scenario
+from jaxscp.lqr import tracking_gains
+from jaxscp.montecarlo import rollout
+from jaxscp.simulate import substep_maps
+from jaxscp.wind import WindSpec, sample_wind
+
+log = logging.getLogger("jaxscp")
+STUDY = Path(__file__).resolve().parent.parent / "studies" / "paper.toml"
+COLUMNS = ["name", "value", "unit", "baseline", "baseline_value", "ratio"]
+
+
+def _numpy_batched(scenario, maps, x_nom, u_nom, K, wind) -> np.ndarray:
+    """Min path clearance (n,) with numpy, the batch axis leading, the generic matrices."""
+    A, Bm, Bp, z, E = (np.asarray(a) for a in (maps.A, maps.B_minus, maps.B_plus, maps.z, maps.E))
+    lo, hi = np.asarray(scenario.u_min), np.asarray(scenario.u_max)
+    n, N, P, _ = wind.shape
+    S = maps.n_substeps
+    x = np.broadcast_to(x_nom[0], (n, 6)).copy()
+    centers, radii = scenario.centers, scenario.radii
+    best = np.full((n, len(radii)), np.inf)
+    for k in range(N):
+        du = -(x - x_nom[k]) @ K[k].T
+        us, ue = np.clip(u_nom[k] + du, lo, hi), np.clip(u_nom[k + 1] + du, lo, hi)
+        for j in range(S):
+            ua, ub = us + (ue - us) * (j / S), us + (ue - us) * ((j + 1) / S)
+            w = wind[:, k, j * P // S]
+            x = x @ A.T + ua @ Bm.T + ub @ Bp.T + z + w @ E.T
+            d = np.linalg.norm(x[:, None, :3] - centers, axis=-1)
+            best = np.minimum(best, d)
+    return np.min(best - radii, axis=1)
+
+
+def _python_loop(scenario, maps, x_nom, u_nom, K, wind) -> np.ndarray:
+    """Min path clearance (n,), one sample at a time."""
+    A, Bm, Bp, z, E = (np.asarray(a) for a in (maps.A, maps.B_minus, maps.B_plus, maps.z, maps.E))
+    lo, hi = np.asarray(scenario.u_min), np.asarray(scenario.u_max)
+    n, N, P, _ = wind.shape
+    S = maps.n_substeps
+    out = np.empty(n)
+    for i in range(n):
+        x = x_nom[0].copy()
+        best = np.inf
+        for k in range(N):
+            du = -K[k] @ (x - x_nom[k])
+            us, ue = np.clip(u_nom[k] + du, lo, hi), np.clip(u_nom[k + 1] + du, lo, hi)
+            for j in range(S):
+                ua, ub = us + (ue - us) * (j / S), us + (ue - us) * ((j + 1) / S)
+                x = A @ x + Bm @ ua + Bp @ ub + z + E @ wind[i, k, j * P // S]
+                for c, r in zip(scenario.centers, scenario.radii):
+                    best = min(best, float(np.linalg.norm(x[:3] - c)) - r)
+        out[i] = best
+    return out
+
+
+def _jax_rate(
+    plant, ref, policy, wind: jax.Array, chunk: int, repeats: int
+) -> tuple[float, jax.Array]:
+    """Best rollouts/s over `repeats` passes through `wind` in chunks (compiled beforehand)."""
+    n = wind.shape[0]
+    eta = jnp.zeros((chunk, 6))
+    rollout.fly_batch(plant, ref, policy, wind[:chunk], eta).fuel.block_until_ready()
+    best, clear = 0.0, None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        parts = []
+        for s in range(0, n, chunk):
+            m = rollout.fly_batch(plant, ref, policy, wind[s : s + chunk], eta)
+            parts.append(m.min_clearance_path)
+        clear = jnp.concatenate(parts)
+        clear.block_until_ready()
+        best = max(best, n / (time.perf_counter() - t0))
+    return best, clear
+
+
+def run_bench(results_root: Path, quick: bool) -> Path:
+    """Measure and write results_root/bench/bench.csv; returns the folder."""
+    from jaxscp.scp import ScpEngine
+    from jaxscp.study import load_study, nominal_segment
+
+    study = load_study(STUDY)
+    scenario: Scenario = study.scenario
+    nominal = ScpEngine(scenario, study.scp).solve(nominal_segment(scenario)).trajectory
+    S = 20
+    plant = rollout.make_plant(scenario, S)
+    ref = rollout.reference(scenario, nominal.x, nominal.u)
+    K = tracking_gains(scenario, study.lqr)
+    policy = rollout.POLICIES["lqr"](
+        rollout.PolicySource(scenario=scenario, lqr_gains=K), jnp.float64
+    )
+    maps = substep_maps(scenario, S)
+    x_nom, u_nom = np.asarray(nominal.x), np.asarray(nominal.u)
+    spec = WindSpec(
+        w_max=1.0, axes=(1,), n_intervals=scenario.n_intervals, n_substeps=S, dt=scenario.dt
+    )
+    key = jax.random.key(0)
+    small, large = (1_000, 4_000) if quick else (10_000, 1_000_000)
+    chunk = small
+    rows = []
+
+    t0 = time.perf_counter()
+    wind_large = jnp.concatenate(
+        [
+            sample_wind(key, jnp.arange(s, s + chunk), "piecewise_interval", spec)
+            for s in range(0, large, chunk)
+        ]
+    )
+    wind_large.block_until_ready()
+    rows.append(("wind_samples_per_s_piecewise_interval", large / (time.perf_counter() - t0)))
+    wind_sub = sample_wind(key, jnp.arange(small), "piecewise_substep", spec)
+
+    rate_small, clear = _jax_rate(plant, ref, policy, wind_large[:small], small, 3)
+    rate_large, _ = _jax_rate(plant, ref, policy, wind_large, chunk, 2)
+    rate_sub, clear_sub = _jax_rate(plant, ref, policy, wind_sub, small, 3)
+    tag_small, tag_large = ("1e3", "4e3") if quick else ("1e4", "1e6")
+
+    n_np = small
+    w_np = np.asarray(wind_large[:n_np])
+    t0 = time.perf_counter()
+    clear_np = _numpy_batched(scenario, maps, x_nom, u_nom, K, w_np)
+    numpy_rate = n_np / (time.perf_counter() - t0)
+    n_py = 2 if quick else 20
+    t0 = time.perf_counter()
+    clear_py = _python_loop(scenario, maps, x_nom, u_nom, K, w_np[:n_py])
+    python_rate = n_py / (time.perf_counter() - t0)
+    agree_np = float(np.max(np.abs(clear_np - np.asarray(clear))))
+    agree_py = float(np.max(np.abs(clear_py - np.asarray(clear)[:n_py])))
+    clear_sub_np = _numpy_batched(scenario, maps, x_nom, u_nom, K, np.asarray(wind_sub[:50]))
+    agree_sub = float(np.max(np.abs(clear_sub_np - np.asarray(clear_sub)[:50])))
+
+    table = []
+    baselines = {"numpy_batched": numpy_rate, "python_loop": python_rate}
+    measures = {
+        f"lqr_rollouts_per_s_{tag_small}": rate_small,
+        f"lqr_rollouts_per_s_{tag_large}": rate_large,
+        f"lqr_rollouts_per_s_{tag_small}_substep_wind": rate_sub,
+    }
+    for name, value in measures.items():
+        for base, base_value in baselines.items():
+            table.append((name, value, "rollouts/s", base, base_value, value / base_value))
+    for base, base_value in baselines.items():
+        table.append((f"{base}_rollouts_per_s", base_value, "rollouts/s", "", np.nan, np.nan))
+    for name, value in rows:
+        table.append((name, value, "samples/s", "", np.nan, np.nan))
+    table.append(("max_abs_diff_numpy_min_clearance", agree_np, "m", "", np.nan, np.nan))
+    table.append(("max_abs_diff_python_min_clearance", agree_py, "m", "", np.nan, np.nan))
+    table.append(("max_abs_diff_numpy_min_clearance_substep", agree_sub, "m", "", np.nan, np.nan))
+    folder = Path(results_root) / "bench"
+    folder.mkdir(parents=True, exist_ok=True)
+    frame = pd.DataFrame(table, columns=COLUMNS)
+    frame.to_csv(folder / "bench.csv", index=False, float_format="%.6g")
+    for row in table:
+        log.info("bench: %s = %.4g %s (baseline %s)", row[0], row[1], row[2], row[3] or "-")
+    if max(agree_np, agree_py, agree_sub) > 1e-8:
+        raise RuntimeError(f"bench: implementations disagree by {max(agree_np, agree_py):.3g} m")
+    return folder

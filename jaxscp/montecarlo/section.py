@@ -1,0 +1,400 @@
+"""The `[montecarlo]` study section: every vmapped strategy through the same sampled winds."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from jaxscp.config import ConfigError, Scenario
+from jaxscp.lqr import tracking_gains
+from jaxscp.montecarlo import adversarial, rollout, stats
+from jaxscp.wind import AXES, WIND_CLASSES, WindSpec, sample_wind
+
+log = logging.getLogger("jaxscp")
+
+
+@dataclass(frozen=True, kw_only=True)
+class MonteCarloConfig:
+    """Samples, wind and strategies of a Monte Carlo evaluation."""
+
+    strategies: tuple[str, ...] = ("open_loop", "lqr")  # names in rollout.POLICIES
+    wind_classes: tuple[str, ...] = ("constant", "piecewise_interval", "bang_bang")
+    samples: int = 1000  # per strategy and wind class
+    w_max: float = 1.0  # m/s (drift) or m/s^2 (force), bound on ||w(t)||_2
+    wind_axes: str = "xyz"  # axes the wind may blow along, e.g. "y"
+    extreme_fraction: float = 0.5  # share of samples with amplitude on the bound
+    n_substeps: int = 20  # sub-steps per interval (wind and clearance resolution)
+    seed: int = 0
+    dtype: Literal["float64", "float32"] = "float64"
+    chunk_size: int = 10000  # samples per jitted batch (about the fastest on 2 CPU cores)
+    funnel_file: str | None = None  # funnel.npz path (relative to the working directory)
+    funnel_samples: int = 10000  # funnel-check samples per wind class, starts in E_0
+    boundary_fraction: float = 0.8  # share of funnel-check starts on the boundary of E_0
+    adversarial_starts: int = 64  # gradient-ascent starts per strategy
+    adversarial_steps: int = 40  # gradient steps per start
+    figure_samples: int = 40  # flights drawn per strategy
+
+    def __post_init__(self) -> None:
+        for name in ("samples", "n_substeps", "chunk_size", "funnel_samples"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("adversarial_starts", "adversarial_steps", "figure_samples"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if not self.w_max >= 0:
+            raise ConfigError(f"w_max: must be >= 0, got {self.w_max}")
+        if not self.strategies:
+            raise ConfigError("strategies: must name at least one strategy")
+        for s in self.strategies:
+            if s not in rollout.POLICIES:
+                raise ConfigError(
+                    f"strategies: unknown strategy {s!r} (known: {', '.join(rollout.POLICIES)})"
+                )
+        if len(set(self.strategies)) != len(self.strategies):
+            raise ConfigError("strategies: names must be unique")
+        if not self.wind_classes:
+            raise ConfigError("wind_classes: must name at least one class")
+        for c in self.wind_classes:
+            if c not in WIND_CLASSES:
+                raise ConfigError(
+                    f"wind_classes: unknown wind class {c!r} (known: {', '.join(WIND_CLASSES)})"
+                )
+        if len(set(self.wind_classes)) != len(self.wind_classes):
+            raise ConfigError("wind_classes: names must be unique")
+        axes = self.wind_axes
+        if not axes or any(a not in AXES for a in axes) or len(set(axes)) != len(axes):
+            raise ConfigError(f"wind_axes: must be distinct letters of 'xyz', got {axes!r}")
+        for name in ("extreme_fraction", "boundary_fraction"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"{name}: must lie in [0, 1]")
+
+    @property
+    def axes(self) -> tuple[int, ...]:
+        return tuple(sorted(AXES[a] for a in self.wind_axes))
+
+    def wind_spec(self, scenario: Scenario) -> WindSpec:
+        return WindSpec(
+            w_max=self.w_max,
+            axes=self.axes,
+            n_intervals=scenario.n_intervals,
+            n_substeps=self.n_substeps,
+            dt=scenario.dt,
+            extreme_fraction=self.extreme_fraction,
+        )
+
+
+CONFIG = MonteCarloConfig
+
+
+def validate(cfg: MonteCarloConfig, scenario: Scenario) -> None:
+    """Cross-checks against the scenario before any work."""
+    if cfg.funnel_file is not None:
+        rollout.load_funnel(Path(cfg.funnel_file), scenario, "montecarlo.funnel_file")
+    if cfg.dtype == "float64" and not jax.config.jax_enable_x64:
+        raise ConfigError("dtype: float64 needs jax_enable_x64 (set by the CLI)")
+
+
+def _funnel(ctx, cfg: MonteCarloConfig) -> rollout.Funnel | None:
+    scenario = ctx.study.scenario
+    if cfg.funnel_file is not None:
+        return rollout.load_funnel(Path(cfg.funnel_file), scenario, "montecarlo.funnel_file")
+    if "funnel_npz" in ctx.shared:
+        return rollout.load_funnel(Path(ctx.shared["funnel_npz"]), scenario, "funnel_npz")
+    if "funnel" in cfg.strategies:
+        raise ConfigError(
+            "montecarlo.strategies: 'funnel' needs montecarlo.funnel_file or a [funnel] table"
+        )
+    return None
+
+
+def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
+    """Write summary.csv (and samples.csv when asked) and figures; return manifest entries."""
+    scenario = ctx.study.scenario
+    dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
+    funnel = _funnel(ctx, cfg)
+    plant = rollout.make_plant(scenario, cfg.n_substeps, dtype)
+    source = rollout.PolicySource(
+        scenario=scenario, lqr_gains=tracking_gains(scenario, ctx.study.lqr), funnel=funnel
+    )
+    nominal_ref = rollout.reference(scenario, ctx.nominal.x, ctx.nominal.u, dtype)
+    flights = {}
+    for name in cfg.strategies:
+        policy = rollout.POLICIES[name](source, dtype)
+        if name == "funnel":
+            ref = rollout.reference(scenario, funnel.x_nom, funnel.u_nom, dtype, funnel)
+            flights[name] = (ref, policy, True)
+        else:
+            flights[name] = (nominal_ref, policy, False)
+    spec = cfg.wind_spec(scenario)
+    key = jax.random.key(cfg.seed)
+    timings: dict[str, float] = {}
+    rollouts = 0
+    rows, sample_frames, per_class = [], [], {}
+
+    t0 = time.perf_counter()
+    for wind_class in cfg.wind_classes:
+        class_key = jax.random.fold_in(key, WIND_CLASSES.index(wind_class))
+
+        def batch(idx, class_key=class_key, wind_class=wind_class):
+            wind = sample_wind(class_key, jnp.asarray(idx), wind_class, spec, dtype)
+            return wind, jnp.zeros((len(idx), 6), dtype)
+
+        result = rollout.evaluate(
+            plant, flights, batch, cfg.samples, cfg.chunk_size, ctx.options.progress, wind_class
+        )
+        per_class[wind_class] = result
+        rollouts += cfg.samples * len(flights)
+        for name, m in result.items():
+            rows.append(
+                stats.summary_row(
+                    name, wind_class, scenario.wind_channel, cfg.w_max, m, name == "funnel"
+                )
+            )
+            sample_frames.append(_samples_frame(name, wind_class, m))
+    timings["sampled_s"] = time.perf_counter() - t0
+
+    check_spec = spec
+    if funnel is not None and funnel.w_max < cfg.w_max:
+        check_spec = dataclasses.replace(spec, w_max=funnel.w_max)
+        log.info("montecarlo: funnel check at the certified bound w_max = %.4g", funnel.w_max)
+    if funnel is not None and "funnel" in flights:
+        t0 = time.perf_counter()
+        ref, policy, _ = flights["funnel"]
+        q0 = jnp.asarray(funnel.Q[0], dtype)
+        for wind_class in cfg.wind_classes:
+            class_key = jax.random.fold_in(key, WIND_CLASSES.index(wind_class))
+            eta_key = jax.random.fold_in(key, 1000 + WIND_CLASSES.index(wind_class))
+
+            def batch(idx, class_key=class_key, eta_key=eta_key, wind_class=wind_class):
+                idx = jnp.asarray(idx)
+                wind = sample_wind(class_key, idx, wind_class, check_spec, dtype)
+                eta = rollout.boundary_deviations(
+                    eta_key, idx, q0, float(funnel.c[0]), cfg.boundary_fraction
+                )
+                return wind, eta
+
+            m = rollout.evaluate(
+                plant,
+                {"funnel_check": (ref, policy, True)},
+                batch,
+                cfg.funnel_samples,
+                cfg.chunk_size,
+                ctx.options.progress,
+                f"funnel check {wind_class}",
+            )["funnel_check"]
+            rollouts += cfg.funnel_samples
+            rows.append(
+                stats.summary_row(
+                    "funnel_check", wind_class, scenario.wind_channel, check_spec.w_max, m, True
+                )
+            )
+            sample_frames.append(_samples_frame("funnel_check", wind_class, m))
+            per_class.setdefault(wind_class, {})["funnel_check"] = m
+        timings["funnel_check_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    worst = {}
+    if cfg.adversarial_starts and cfg.adversarial_steps:
+        adv_key = jax.random.fold_in(key, 2000)
+        for i, (name, (ref, policy, with_ratio)) in enumerate(flights.items()):
+            k = jax.random.fold_in(adv_key, i)
+            worst[name] = {
+                "penetration": adversarial.search(
+                    plant,
+                    ref,
+                    policy,
+                    spec,
+                    k,
+                    cfg.adversarial_starts,
+                    cfg.adversarial_steps,
+                    "penetration",
+                )
+            }
+            if with_ratio:
+                worst[name]["ratio"] = adversarial.search(
+                    plant,
+                    ref,
+                    policy,
+                    check_spec,
+                    jax.random.fold_in(k, 1),
+                    cfg.adversarial_starts,
+                    cfg.adversarial_steps,
+                    "ratio",
+                )
+    timings["adversarial_s"] = time.perf_counter() - t0
+    for row in rows:
+        name = "funnel" if row["strategy"] == "funnel_check" else row["strategy"]
+        if name in worst:
+            row["adversarial_min_clearance"] = worst[name]["penetration"].min_clearance
+            if "ratio" in worst[name]:
+                row["adversarial_ratio_max"] = worst[name]["ratio"].ratio_max
+
+    table = stats.summary_table(rows)
+    table.to_csv(ctx.out_dir / "summary.csv", index=False, float_format="%.6g")
+    if ctx.options.samples_csv:
+        pd.concat(sample_frames).to_csv(
+            ctx.out_dir / "samples.csv", index=False, float_format="%.9g"
+        )
+    t0 = time.perf_counter()
+    figures = ctx.out_dir / "figures"
+    figures.mkdir(exist_ok=True)
+    _figures(ctx, cfg, plant, flights, spec, key, per_class, worst, figures)
+    timings["figures_s"] = time.perf_counter() - t0
+    ctx.shared["montecarlo_summary"] = table
+    rate = (
+        rollouts / timings["sampled_s"]
+        if "funnel_check_s" not in timings
+        else rollouts / (timings["sampled_s"] + timings["funnel_check_s"])
+    )
+    log.info("montecarlo: %d rollouts, %.3g rollouts/s (compilation included)", rollouts, rate)
+    return {
+        "rollouts": rollouts,
+        "rollouts_per_s": rate,
+        **timings,
+        "devices": [str(d) for d in jax.devices()],
+        "adversarial": {
+            name: {
+                obj: dataclasses.asdict(w) | {"wind": None, "eta0": w.eta0.tolist()}
+                for obj, w in ws.items()
+            }
+            for name, ws in worst.items()
+        },
+    }
+
+
+def _samples_frame(strategy: str, wind_class: str, m: dict[str, np.ndarray]) -> pd.DataFrame:
+    frame = pd.DataFrame(m)
+    frame.insert(0, "sample", np.arange(len(frame)))
+    frame.insert(0, "wind_class", wind_class)
+    frame.insert(0, "strategy", strategy)
+    return frame
+
+
+def _figures(ctx, cfg, plant, flights, spec, key, per_class, worst, folder: Path) -> None:
+    """flights_<strategy>.png, min_clearance.png and, with a funnel, containment_ratio.png."""
+    from jaxscp import plotting
+
+    plt = plotting.plt
+    scenario = ctx.study.scenario
+    n = min(cfg.figure_samples, cfg.samples)
+    wind_class = cfg.wind_classes[0]
+    if n:
+        idx = jnp.arange(n)
+        class_key = jax.random.fold_in(key, WIND_CLASSES.index(wind_class))
+        dtype = flights[cfg.strategies[0]][0].x_nom.dtype
+        wind = sample_wind(class_key, idx, wind_class, spec, dtype)
+        for name, (ref, policy, with_ratio) in flights.items():
+            m, rec = rollout.fly_batch(
+                plant, ref, policy, wind, jnp.zeros((n, 6), dtype), with_ratio, record=True
+            )
+            paths = _paths(ref, rec["states"])
+            fig, ax = plt.subplots(figsize=(9, 4.5))
+            plotting.draw_obstacles(ax, scenario, "xy")
+            for p, hit in zip(paths, np.asarray(m.collided)):
+                ax.plot(p[:, 0], p[:, 1], lw=0.7, color="tab:red" if hit else "tab:blue", alpha=0.6)
+            nom = np.asarray(ref.x_nom)
+            ax.plot(nom[:, 0], nom[:, 1], "k--", lw=1.0, label="nominal nodes")
+            if name in worst:
+                w = worst[name]["penetration"]
+                _, rec_w = rollout.fly_batch(
+                    plant,
+                    ref,
+                    policy,
+                    jnp.asarray(w.wind)[None],
+                    jnp.asarray(w.eta0)[None],
+                    with_ratio,
+                    record=True,
+                )
+                pw = _paths(ref, rec_w["states"])[0]
+                ax.plot(pw[:, 0], pw[:, 1], color="k", lw=1.6, label="adversarial worst")
+            ax.set_xlim(-11, 11)
+            ax.legend(loc="upper left", fontsize=8)
+            ax.set_title(
+                f"{name}: {n} flights, wind {wind_class}, |w| <= {cfg.w_max} "
+                f"({scenario.wind_channel}), red = collided"
+            )
+            fig.tight_layout()
+            fig.savefig(folder / f"flights_{name}.png", dpi=120)
+            plt.close(fig)
+
+    cols = min(4, len(cfg.wind_classes))
+    rows = -(-len(cfg.wind_classes) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
+    for ax in axes.flat[len(cfg.wind_classes) :]:
+        ax.set_visible(False)
+    for ax, wc in zip(axes.flat, cfg.wind_classes):
+        for name, m in per_class[wc].items():
+            ax.hist(m["min_clearance_path"], bins=50, histtype="step", label=name, density=True)
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax.set_title(wc, fontsize=9)
+        ax.set_xlabel("min path clearance [m]")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(folder / "min_clearance.png", dpi=120)
+    plt.close(fig)
+
+    if "funnel" in flights:
+        ref, policy, _ = flights["funnel"]
+        n = max(n, 1)
+        q0 = ref.q_inv[0]
+        eta = rollout.boundary_deviations(
+            jax.random.fold_in(key, 3000), jnp.arange(n), jnp.linalg.inv(q0), ref.c[0], 1.0
+        )
+        fig, ax = plt.subplots(figsize=(8, 4))
+        for wc in cfg.wind_classes[:3]:
+            ck = jax.random.fold_in(key, WIND_CLASSES.index(wc))
+            wind = sample_wind(ck, jnp.arange(n), wc, spec, ref.x_nom.dtype)
+            _, rec = rollout.fly_batch(plant, ref, policy, wind, eta, True, record=True)
+            r = _node_ratios(ref, eta, rec["states"])
+            ax.plot(np.arange(r.shape[1]), r.T, lw=0.5, alpha=0.5)
+        if "ratio" in worst.get("funnel", {}):
+            w = worst["funnel"]["ratio"]
+            _, rec = rollout.fly_batch(
+                plant,
+                ref,
+                policy,
+                jnp.asarray(w.wind)[None],
+                jnp.asarray(w.eta0)[None],
+                True,
+                record=True,
+            )
+            r = _node_ratios(ref, jnp.asarray(w.eta0)[None], rec["states"])
+            ax.plot(np.arange(r.shape[1]), r[0], "k", lw=1.8, label="adversarial worst")
+            ax.legend(fontsize=8)
+        ax.axhline(1.0, color="tab:red", lw=1.2)
+        ax.set_xlabel("node k")
+        ax.set_ylabel(r"$c_k\,\eta_k^T Q_k^{-1} \eta_k$")
+        ax.set_title("Funnel containment ratio per node (starts on the boundary of E_0)")
+        fig.tight_layout()
+        fig.savefig(folder / "containment_ratio.png", dpi=120)
+        plt.close(fig)
+
+
+def _paths(ref, states) -> np.ndarray:
+    """Positions along the flights (n, 1 + N S, 3) from the recorded sub-step states."""
+    states = np.asarray(states)
+    n = states.shape[0]
+    x0 = np.broadcast_to(np.asarray(ref.x_nom[0, :3]), (n, 1, 3))
+    return np.concatenate([x0, states[..., :3].reshape(n, -1, 3)], axis=1)
+
+
+def _node_ratios(ref, eta0, states) -> np.ndarray:
+    """c_k eta_k^T Q_k^-1 eta_k (n, K) at every node of recorded flights."""
+    nodes = np.concatenate(
+        [
+            np.asarray(ref.x_nom[0])[None, None] + np.asarray(eta0)[:, None],
+            np.asarray(states)[:, :, -1],
+        ],
+        axis=1,
+    )
+    eta = nodes - np.asarray(ref.x_nom)[None]
+    return np.asarray(ref.c)[None] * np.einsum("nka,kab,nkb->nk", eta, np.asarray(ref.q_inv), eta)

@@ -1,0 +1,78 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxscp.wind import PER_INTERVAL, WIND_CLASSES, WindSpec, sample_wind
+
+N, S = 20, 10
+
+
+def spec(axes=(0, 1, 2), w_max=1.5, extreme=0.5):
+    return WindSpec(
+        w_max=w_max, axes=axes, n_intervals=N, n_substeps=S, dt=0.4, extreme_fraction=extreme
+    )
+
+
+CASES = [(c, (0, 2)) for c in WIND_CLASSES] + [("piecewise_substep", (1,)), ("sinusoid", (1,))]
+SLOW_CASES = [(c, axes) for c in WIND_CLASSES for axes in [(0, 1, 2), (1,)]]
+
+
+@pytest.mark.parametrize(
+    "wind_class,axes", CASES + [pytest.param(*c, marks=pytest.mark.slow) for c in SLOW_CASES]
+)
+def test_within_bound_on_axes_and_extremes(wind_class, axes):
+    sp = spec(axes)
+    w = np.asarray(sample_wind(jax.random.key(3), jnp.arange(400), wind_class, sp))
+    P = 1 if wind_class in PER_INTERVAL else S
+    assert w.shape == (400, N, P, 3)
+    norm = np.linalg.norm(w, axis=-1)
+    assert norm.max() <= sp.w_max * (1 + 1e-12)
+    off = [a for a in range(3) if a not in axes]
+    assert np.all(w[..., off] == 0.0)
+    peak = norm.reshape(400, -1).max(axis=1)
+    # Extreme cases: a good share of the samples reach the bound.
+    assert np.mean(peak > sp.w_max * (1 - 1e-3)) > 0.2
+    assert np.all(np.isfinite(w))
+
+
+def test_sample_independent_of_batch():
+    sp = spec()
+    key = jax.random.key(7)
+    a = sample_wind(key, jnp.arange(50), "piecewise_substep", sp)
+    np.testing.assert_array_equal(
+        np.asarray(a), np.asarray(sample_wind(key, jnp.arange(50), "piecewise_substep", sp))
+    )
+    # sample i comes from fold_in(key, i): the same profile in any batch (to rounding, as the
+    # vectorised code path can differ with the batch size)
+    b = sample_wind(key, jnp.arange(40, 90), "piecewise_substep", sp)
+    np.testing.assert_allclose(np.asarray(a[40:]), np.asarray(b[:10]), rtol=0, atol=1e-14)
+    c = sample_wind(jax.random.key(8), jnp.arange(50), "piecewise_substep", sp)
+    assert not np.allclose(a, c)
+
+
+def test_bang_bang_switches_inside_each_interval():
+    sp = spec(axes=(1,))
+    w = np.asarray(sample_wind(jax.random.key(0), jnp.arange(30), "bang_bang", sp))[..., 1]
+    assert np.allclose(np.abs(w), sp.w_max)
+    flips = np.sum(np.diff(np.sign(w), axis=-1) != 0, axis=-1)
+    assert np.all(flips == 1)
+
+
+def test_uniform_interior_when_no_extremes():
+    sp = spec(axes=(1,), extreme=0.0)
+    w = np.asarray(sample_wind(jax.random.key(0), jnp.arange(4000), "constant", sp))[:, 0, 0, 1]
+    # uniform on [-w_max, w_max]: mean |w| = w_max / 2
+    assert abs(np.mean(np.abs(w)) - sp.w_max / 2) < 0.03
+    assert np.abs(w).max() < sp.w_max
+
+
+def test_float32_and_bad_input():
+    w = sample_wind(jax.random.key(0), jnp.arange(5), "sinusoid", spec(), jnp.float32)
+    assert w.dtype == jnp.float32
+    with pytest.raises(ValueError, match="unknown wind class"):
+        sample_wind(jax.random.key(0), jnp.arange(5), "hurricane", spec())
+    with pytest.raises(ValueError, match="w_max"):
+        spec(w_max=-1.0)
+    with pytest.raises(ValueError, match="w_max"):
+        spec(w_max=float("nan"))
