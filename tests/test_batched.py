@@ -9,7 +9,7 @@ import pytest
 
 from jaxscp.batched import qp
 from jaxscp.batched.bench import cvxpy_tracking, planar_winds, tracking_bench_rows
-from jaxscp.batched.tracking import fly_tracking_jit, tracking_problems
+from jaxscp.batched.tracking import batched_tracking_flights, fly_chunked_jit, tracking_problems
 from jaxscp.dynamics import foh_map
 from jaxscp.scp import ScpEngine, Segment
 from jaxscp.simulate import substep_maps
@@ -17,6 +17,7 @@ from jaxscp.trajectory import Trajectory
 
 MARGIN = 1.0
 SETTINGS = qp.AdmmSettings()
+COLD = dataclasses.replace(SETTINGS, iterations=400)  # cold starts need more
 
 
 def cvxpy_objective(sub, scenario, config, X, U, x_ref, u_ref):
@@ -67,7 +68,7 @@ def fly(setup, horizon, wind, settings=SETTINGS, x0=None):
     scenario, config, nominal, maps, _ = setup
     problems = tracking_problems(scenario, config, nominal, horizon, MARGIN, settings)
     x0 = jnp.asarray(nominal.x[0] if x0 is None else x0)
-    return problems, fly_tracking_jit(
+    return problems, fly_chunked_jit(
         problems, jnp.asarray(nominal.u), x0, jnp.asarray(wind), maps, settings
     )
 
@@ -84,12 +85,12 @@ def test_agrees_with_clarabel_on_rollout_subproblems(setup, horizon):
     for k in range(N):
         H = min(horizon, N - k)
         data = jax.tree_util.tree_map(lambda a, k=k: a[k], problems)
-        x_obs = flights.x[:, k]
-        sol = solve(data, x_obs, cold(data, x_obs), SETTINGS)
+        theta = jnp.concatenate([flights.x[:, k], flights.u_start[:, k]], axis=1)
+        sol = solve(data, theta, cold(data, theta), COLD)
         x_ref, u_ref = np.asarray(nominal.x)[k : k + H + 1], np.asarray(nominal.u)[k : k + H + 1]
         ref = Trajectory(x=x_ref, u=u_ref, t=np.asarray(nominal.t)[k : k + H + 1])
-        for i in range(len(x_obs)):
-            xo = np.asarray(x_obs[i])
+        for i in range(len(theta)):
+            xo, uo = np.asarray(theta[i, :6]), np.asarray(theta[i, 6:])
             segment = Segment(
                 x_init=xo,
                 x_final=x_ref[-1],
@@ -97,6 +98,7 @@ def test_agrees_with_clarabel_on_rollout_subproblems(setup, horizon):
                 t0=float(nominal.t[k]),
                 radius_margin=MARGIN,
                 terminal="soft",
+                u_init=uo,
             )
             result = engine.solve_once(segment, ref)
             assert bool(sol.feasible[i]) == result.ok, (k, i, result.message)
@@ -104,7 +106,8 @@ def test_agrees_with_clarabel_on_rollout_subproblems(setup, horizon):
                 continue
             assert bool(sol.converged[i]), (k, i, float(sol.prim_res[i]))
             sub = engine.subproblem_for(segment)
-            X, U = (np.asarray(a)[: H + 1] for a in qp.unpack(data, sol.x[i], x_obs[i]))
+            X, U = (np.asarray(a)[: H + 1] for a in qp.unpack(data, sol.x[i], theta[i]))
+            np.testing.assert_allclose(U[0], uo, atol=1e-12)
             ours = cvxpy_objective(sub, scenario, config, X, U, x_ref, u_ref)
             theirs = float(sub.problem.value)
             gaps.append((ours - theirs) / abs(theirs))
@@ -119,15 +122,20 @@ def test_agrees_with_clarabel_on_rollout_subproblems(setup, horizon):
 
 def test_closed_loop_equals_cvxpy_closed_loop(setup):
     scenario, config, nominal, maps, wind = setup
-    _, flights = fly(setup, 2, wind[:2])
+    flights = batched_tracking_flights(scenario, config, nominal, 2, MARGIN, wind, maps, SETTINGS)
     engine = ScpEngine(scenario, config)
-    for i in range(2):
+    failures = 0
+    for i in range(len(wind)):
         ref = cvxpy_tracking(engine, nominal, wind[i], 2, MARGIN, maps)
         ok = np.asarray(flights.converged[i] & flights.feasible[i])
-        np.testing.assert_array_equal(ok, ref.ok)
+        np.testing.assert_array_equal(ok, [s == "ok" for s in ref.statuses])
+        failures += int(np.sum(~ok))
         np.testing.assert_allclose(np.asarray(flights.x[i]), ref.x, atol=1e-6)
-        np.testing.assert_allclose(np.asarray(flights.u_start[i]), ref.u_start, atol=1e-4)
-        np.testing.assert_allclose(np.asarray(flights.u_end[i]), ref.u_end, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(flights.path[i]), ref.path, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(flights.u_start[i]), ref.u_start, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(flights.u_end[i]), ref.u_end, atol=1e-6)
+        assert bool(flights.saturated[i]) == ref.saturated
+    assert failures > 0  # the failure policy (hold u_prev, ramp to the nominal's) is exercised
 
 
 def test_infeasible_and_unconverged_samples_are_flagged(setup):
@@ -135,29 +143,35 @@ def test_infeasible_and_unconverged_samples_are_flagged(setup):
     # Sample 0 starts 0.5 m above the plane that the state box pins: infeasible at node 0.
     x0 = np.tile(np.asarray(nominal.x[0]), (3, 1))
     x0[0, 2] += 0.5
-    problems = tracking_problems(scenario, config, nominal, 2, MARGIN, SETTINGS)
-    maps = setup[3]
-    flights = fly_tracking_jit(
-        problems, jnp.asarray(nominal.u), jnp.asarray(x0), jnp.asarray(wind[:3]), maps, SETTINGS
-    )
+    _, flights = fly(setup, 2, wind[:3], x0=x0)
     assert not bool(flights.feasible[0, 0])
     assert int(flights.failed_node[0]) == 0
     assert bool(np.all(flights.feasible[1:, 0]))
     assert np.all(np.isfinite(np.asarray(flights.x)))
     engine = ScpEngine(scenario, config)
-    first = Segment(x_init=x0[0], x_final=np.asarray(nominal.x[2]), n_intervals=2, terminal="soft")
+    first = Segment(
+        x_init=x0[0],
+        x_final=np.asarray(nominal.x[2]),
+        n_intervals=2,
+        terminal="soft",
+        u_init=np.asarray(nominal.u[0]),
+    )
     ref = Trajectory(x=nominal.x[:3], u=nominal.u[:3], t=nominal.t[:3])
     assert not engine.solve_once(dataclasses.replace(first, radius_margin=MARGIN), ref).ok
-    # Too few iterations: every solve is flagged unconverged and never applied.
-    starved = dataclasses.replace(SETTINGS, max_iter=25)
+    # No iterations, no polish, no retry: every solve is flagged unconverged and never applied.
+    starved = dataclasses.replace(SETTINGS, iterations=0, polish_steps=0, retry_rounds=0)
     _, flights = fly(setup, 2, wind[:2], starved)
     assert not np.any(np.asarray(flights.converged))
     np.testing.assert_array_equal(np.asarray(flights.failed_node), 0)
     np.testing.assert_allclose(
         np.asarray(flights.u_start), np.broadcast_to(nominal.u[:-1], flights.u_start.shape)
     )
+    np.testing.assert_allclose(
+        np.asarray(flights.u_end), np.broadcast_to(nominal.u[1:], flights.u_end.shape)
+    )
 
 
+@pytest.mark.slow
 def test_bench_rows(paper, nominal):
     rows = tracking_bench_rows(paper.scenario, paper.scp, nominal, 20, n_cvxpy=1)
     (row,) = rows

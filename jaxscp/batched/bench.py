@@ -1,31 +1,23 @@
 """Benchmark rows: batched closed-loop `tracking_scp_margin` in JAX against cvxpy one problem at
-a time, measured in the same call, and the cvxpy closed loop it is compared with."""
+a time (`TrackingScp` flown by `jaxscp.closed_loop.fly`), measured in the same call."""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxscp.batched.qp import AdmmSettings
-from jaxscp.batched.tracking import fly_tracking_jit, tracking_problems
+from jaxscp.batched.tracking import batched_tracking_flights
+from jaxscp.closed_loop import Flight, fly
 from jaxscp.config import Scenario, ScpConfig
-from jaxscp.scp import ScpEngine, Segment
-from jaxscp.simulate import SubstepMaps, propagate_interval, saturate, substep_maps
+from jaxscp.scp import ScpEngine
+from jaxscp.simulate import SubstepMaps, substep_maps
+from jaxscp.strategies.replanning import TrackingScp
 from jaxscp.trajectory import Trajectory
 
-
-@dataclass(frozen=True, kw_only=True)
-class CvxpyFlight:
-    """One sample flown with `ScpEngine.solve_once` at every node."""
-
-    x: np.ndarray  # (N + 1, 6)
-    u_start: np.ndarray  # (N, 3), applied
-    u_end: np.ndarray  # (N, 3)
-    ok: np.ndarray  # (N,), bool: the node's solve succeeded and was applied
+DEFAULT_SETTINGS = AdmmSettings()
 
 
 def cvxpy_tracking(
@@ -35,34 +27,11 @@ def cvxpy_tracking(
     horizon: int,
     margin: float,
     maps: SubstepMaps,
-) -> CvxpyFlight:
+) -> Flight:
     """The closed loop of `tracking_scp(_margin)` for one wind (N, S, 3), one cvxpy solve per
-    node; a failed solve flies the nominal ramp."""
-    N = engine.scenario.n_intervals
-    nx, nu, nt = (np.asarray(a, dtype=float) for a in (nominal.x, nominal.u, nominal.t))
-    x = nx[0]
-    xs, ua, ub, oks = [x], [], [], []
-    for k in range(N):
-        H = min(horizon, N - k)
-        ref = Trajectory(x=nx[k : k + H + 1], u=nu[k : k + H + 1], t=nt[k : k + H + 1])
-        segment = Segment(
-            x_init=x,
-            x_final=nx[k + H],
-            n_intervals=H,
-            t0=float(nt[k]),
-            radius_margin=margin,
-            terminal="soft",
-        )
-        result = engine.solve_once(segment, ref)
-        plan = result.trajectory if result.ok else ref
-        a, _ = saturate(jnp.asarray(plan.u[0]), maps)
-        b, _ = saturate(jnp.asarray(plan.u[1]), maps)
-        x = np.asarray(propagate_interval(jnp.asarray(x), a, b, jnp.asarray(wind[k]), maps)[-1])
-        xs.append(x)
-        ua.append(np.asarray(a))
-        ub.append(np.asarray(b))
-        oks.append(result.ok)
-    return CvxpyFlight(x=np.array(xs), u_start=np.array(ua), u_end=np.array(ub), ok=np.array(oks))
+    node: `TrackingScp` flown by the one closed-loop simulator."""
+    strategy = TrackingScp(engine=engine, nominal=nominal, horizon=horizon, margin=margin)
+    return fly(strategy, engine.scenario, wind, maps)
 
 
 def planar_winds(
@@ -84,23 +53,23 @@ def tracking_bench_rows(
     nominal: Trajectory,
     n_samples: int,
     *,
-    horizon: int = 1,
+    horizon: int = 2,
     margin: float = 1.0,
     n_substeps: int = 4,
     w_max: float = 1.0,
     n_cvxpy: int = 3,
-    settings: AdmmSettings = AdmmSettings(),
+    settings: AdmmSettings = DEFAULT_SETTINGS,
     seed: int = 0,
 ) -> list[dict]:
-    """Closed-loop samples per second of batched `tracking_scp_margin` and of cvxpy one
-    problem at a time (`n_cvxpy` samples, scaled per sample), on the same winds."""
+    """Closed-loop samples per second of batched `tracking_scp_margin` (problem build included,
+    compilation excluded) and of cvxpy one problem at a time (`n_cvxpy` samples), on the same
+    winds; also the share of samples whose every node's solve was applied."""
     maps = substep_maps(scenario, n_substeps)
     wind = planar_winds(scenario, n_samples, n_substeps, w_max, seed)
-    problems = tracking_problems(scenario, scp, nominal, horizon, margin, settings)
-    args = (problems, jnp.asarray(nominal.u), jnp.asarray(nominal.x[0]))
-    jax.block_until_ready(fly_tracking_jit(*args, jnp.asarray(wind), maps, settings))  # compile
+    args = (scenario, scp, nominal, horizon, margin, wind, maps, settings)
+    jax.block_until_ready(batched_tracking_flights(*args))  # compile
     t0 = time.perf_counter()
-    jax.block_until_ready(fly_tracking_jit(*args, jnp.asarray(wind), maps, settings))
+    flights = jax.block_until_ready(batched_tracking_flights(*args))
     jax_rate = n_samples / (time.perf_counter() - t0)
 
     engine = ScpEngine(scenario, scp)
@@ -117,5 +86,6 @@ def tracking_bench_rows(
             "baseline": "cvxpy_one_at_a_time",
             "baseline_value": cvxpy_rate,
             "ratio": jax_rate / cvxpy_rate,
+            "ok_share": float(np.mean(np.asarray(flights.ok))),
         }
     ]

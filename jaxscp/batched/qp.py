@@ -1,27 +1,41 @@
-"""A batched fixed-structure ADMM solver for the tracking-style SCP subproblem.
+"""A batched fixed-structure ADMM solver, with an active-set polish, for the tracking-style SCP
+subproblem.
 
-The subproblem of `jaxscp.scp.ConvexSubproblem` (soft terminal, no walls, free end controls) is
-rebuilt here from the scenario, the SCP settings and the reference, in the form
+The subproblem of `jaxscp.scp.ConvexSubproblem` (soft terminal, no walls, first control fixed)
+is rebuilt here from the scenario, the SCP settings and the reference, in the form
 
-    minimise  1/2 x'Px + q'x + g(Ax + c),   c = c0 + C x_obs,
+    minimise  1/2 x'Px + q'x + g(Ax + c),   c = c0 + C theta,   theta = (x_obs, u_prev),
 
-where x holds the free entries of (X_1..X_H, U_0..U_H): X_0 = x_obs and the state components
-pinned by equal box bounds are eliminated. P is diagonal (trust region and soft terminal
+where x holds the free entries of (X_1..X_H, U_1..U_H): X_0 = x_obs, U_0 = u_prev and the state
+components pinned by equal box bounds are eliminated. P is diagonal (trust and terminal
 penalties) and g is separable over row blocks, each with a closed-form prox:
 
     dyn    X_{i+1} - A X_i - B- U_i - B+ U_{i+1} - z   w_virtual ||.||_1  (soft threshold)
-    fuel   U_i, i < H                                  w_fuel ||.||_2     (block soft threshold,
-                                                       the prox of the second-order-cone epigraph)
+    fuel   U_i, 1 <= i < H                             w_fuel ||.||_2     (block soft threshold)
     trust  X_i[:3] - x_ref_i[:3], i >= 1               indicator of the l1 ball (projection)
-    box    x                                           indicator of the box (clip)
-    obs    a . p at nodes and intermediate points      w_slack max(0, b - .)^2 (closed form)
+    box    rows of x near a bound of the reference     indicator of the box (clip)
+    obs    a . p near an obstacle, nodes and inner     w_slack max(0, b - .)^2 (closed form)
+           points
 
-Constraints on X_0 alone (its box and trust row) do not involve x: they are checked directly and
-a violation marks the sample infeasible, as Clarabel would report it. Every matrix depends on the
-node only (never on the sample), so (P + A'RA)^-1 is formed once per node and shared by all
-samples; the iteration is OSQP's (relaxation alpha, per-row penalties rho) with g's prox in place
-of the projection. Horizons shorter than `horizon` are padded with inactive stages (unit
-curvature, zero rows), so every node of a run shares one layout.
+Rows that cannot matter at the reference (a bound or an inflated sphere farther than `reach`)
+are left out of the solve and checked at its solution instead: if they hold there, the solution
+is optimal for the full problem (leaving out a term that is zero at the optimum, or a constraint
+that holds there, does not move it); if not, the sample is flagged. Rows on X_0, U_0 alone are
+constant: the boxes on them are checked directly (a violation is infeasible, as Clarabel
+reports it), their obstacle slacks do not move the optimum.
+
+Every matrix depends on the node only (never on the sample): (P + A'RA)^-1 is formed once per
+node and shared by all samples. A fixed budget of ADMM iterations (OSQP's iteration, relaxation
+alpha, per-row penalties rho, g's prox in place of the projection) finds the active set; a few
+Newton steps on the active set (equalities by an augmented Lagrangian, the fuel norm by its
+Hessian) polish x and the duals. The polish is safeguarded: every point is scored by its
+combined optimality residual and only a better one replaces the ADMM iterate (a wrong
+active-set guess can throw Newton far off); a second chain starts with every dynamics row held
+at zero. A sample still above tolerance gets up to `retry_rounds` rounds of more ADMM iterations
+and another polish; the residuals of the best pair decide whether the solve converged, and one
+that did not is flagged (the closed loop then flies the failure policy). Horizons shorter than
+`horizon` are padded with inactive stages and every node with inert rows, so every node of a
+run shares one layout.
 """
 
 from __future__ import annotations
@@ -37,11 +51,12 @@ from jaxscp.config import Scenario, ScpConfig
 from jaxscp.dynamics import NU, NX, foh_map, intra_interval_maps
 
 BIG = 1.0e20  # bound of an inactive row
+NT = NX + NU  # per-sample data theta = (x_obs, u_prev)
 
 
 @dataclass(frozen=True, kw_only=True)
 class AdmmSettings:
-    """Penalties, relaxation and stopping rule of the batched ADMM."""
+    """Penalties, iteration budget, polish and tolerances of the batched solver."""
 
     rho_dyn: float = 1.0e3  # dynamics rows (exact l1 penalty: near-equalities)
     rho_fuel: float = 10.0
@@ -49,11 +64,18 @@ class AdmmSettings:
     rho_box: float = 1.0
     rho_obs: float = 1.0e2
     alpha: float = 1.6  # over-relaxation
-    max_iter: int = 4000
-    check_every: int = 25  # iterations between residual checks
-    eps_prim: float = 1.0e-9  # max-norm of A x + c - z
-    eps_dual: float = 1.0e-9  # max-norm of P x + q + A'y
-    feas_tol: float = 1.0e-7  # tolerance of the X_0 box and trust rows
+    iterations: int = 300  # ADMM iterations per solve (fixed budget)
+    polish_steps: int = 6  # active-set Newton steps after ADMM (each chain: see `solve`)
+    retry_rounds: int = 4  # if still above tolerance: this many rounds of more ADMM + polish
+    retry_iterations: int = 100  # ADMM iterations of each retry round
+    sigma: float = 1.0e7  # augmented-Lagrangian penalty of the polish's equalities
+    eps_abs: float = 1.0e-9  # residual tolerances: eps_abs + eps_rel * scale
+    eps_rel: float = 1.0e-9
+    feas_tol: float = 1.0e-7  # tolerance of the boxes on X_0, U_0 and of the checked rows
+    box_reach: float = 8.0  # a state's box row is solved when the reference is this close to
+    # its bound (controls' always: the last one is cheap to move)
+    obstacle_reach: float = 5.0  # m, an obstacle row is solved when the reference is this close
+    chunk: int = 250  # samples per vmapped chunk (cache-sized)
 
 
 @jax.tree_util.register_dataclass
@@ -64,20 +86,25 @@ class QpData:
     K: jax.Array  # (n, m), (P + A'RA)^-1 A'
     kq: jax.Array  # (n,), (P + A'RA)^-1 q
     A: jax.Array  # (m, n)
+    outer: jax.Array  # (m, n * n), a_r a_r' of every row (the polish's Hessian)
     rho: jax.Array  # (m,)
     c0: jax.Array  # (m,)
-    C: jax.Array  # (m, 6), dependence of the row offsets on x_obs
+    C: jax.Array  # (m, 9), dependence of the row offsets on theta
     P: jax.Array  # (n,), diagonal
     q: jax.Array  # (n,)
-    lo: jax.Array  # (n,), box rows
-    hi: jax.Array  # (n,)
+    lo: jax.Array  # (n_box,), box rows
+    hi: jax.Array  # (n_box,)
     obs_b: jax.Array  # (n_obs,)
+    chk_A: jax.Array  # (n_chk, n), rows left out of the solve, checked at its solution
+    chk_c0: jax.Array  # (n_chk,)
+    chk_C: jax.Array  # (n_chk, 9)
+    chk_lo: jax.Array  # (n_chk,)
+    chk_hi: jax.Array  # (n_chk,)
     x_guess: jax.Array  # (n,), the reference: cold start and fill of the shifted warm start
-    x0_lo: jax.Array  # (6,), box on X_0
-    x0_hi: jax.Array  # (6,)
-    x0_ref: jax.Array  # (6,), reference at node 0
-    S: jax.Array  # (9 (H + 1), n), full (X, U) = S x + T x_obs + e0
-    T: jax.Array  # (9 (H + 1), 6)
+    theta_lo: jax.Array  # (9,), boxes on X_0 and U_0
+    theta_hi: jax.Array  # (9,)
+    S: jax.Array  # (9 (H + 1), n), full (X, U) = S x + T theta + e0
+    T: jax.Array  # (9 (H + 1), 9)
     e0: jax.Array  # (9 (H + 1),)
     x_shift: jax.Array  # (n,) int, entry of the previous node's x for each entry; -1: none
     row_shift: jax.Array  # (m,) int, the same for the rows
@@ -85,6 +112,7 @@ class QpData:
     n_dyn: int = dataclasses.field(metadata=dict(static=True))
     n_fuel: int = dataclasses.field(metadata=dict(static=True))
     n_trust: int = dataclasses.field(metadata=dict(static=True))
+    n_box: int = dataclasses.field(metadata=dict(static=True))
     w_virtual: float = dataclasses.field(metadata=dict(static=True))
     w_fuel: float = dataclasses.field(metadata=dict(static=True))
     w_slack: float = dataclasses.field(metadata=dict(static=True))
@@ -106,12 +134,21 @@ class QpSolution:
     """A solve's outcome for one sample (leading axes under vmap)."""
 
     x: jax.Array  # (n,)
-    state: AdmmState
-    prim_res: jax.Array  # (), max |A x + c - z|
+    state: AdmmState  # the polished pair: z = A x + c, y the duals
+    prim_res: jax.Array  # (), max |A x + c - prox(A x + c + y / rho)|
     dual_res: jax.Array  # (), max |P x + q + A'y|
-    iterations: jax.Array  # ()
-    converged: jax.Array  # (), bool: residuals below tolerance
-    feasible: jax.Array  # (), bool: the X_0 rows hold
+    converged: jax.Array  # (), bool: residuals below tolerance, checked rows hold
+    feasible: jax.Array  # (), bool: x_obs, u_prev lie in their boxes
+
+
+@dataclass(frozen=True, kw_only=True)
+class NodeLayout:
+    """A node's problem in numpy before padding, with the keys that match its entries and rows
+    to the next node's (stage i here is stage i - 1 there)."""
+
+    arrays: dict[str, np.ndarray]
+    x_keys: list[tuple]
+    row_keys: dict[str, list[tuple]]  # per row block
 
 
 def _check_supported(scenario: Scenario) -> None:
@@ -123,13 +160,11 @@ def _check_supported(scenario: Scenario) -> None:
 
 
 def _obstacle_rows(
-    scenario: Scenario,
-    config: ScpConfig,
-    p_ref: np.ndarray,
-    margin: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Linearised rows a . p >= b (J, n_points, 3), (J, n_points) about positions p_ref."""
-    a_all, b_all = [], []
+    scenario: Scenario, config: ScpConfig, p_ref: np.ndarray, margin: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Linearised rows a . p >= b (J, n_points, 3), (J, n_points) about positions p_ref, and
+    the reference's clearance to each inflated sphere (J, n_points)."""
+    a_all, b_all, gap = [], [], []
     for sphere in scenario.obstacles:
         center = np.asarray(sphere.center, dtype=float)
         R = sphere.radius + config.clearance_buffer + margin
@@ -146,18 +181,16 @@ def _obstacle_rows(
             b = 1.0 - dist**2 / R**2 + np.sum(a * p_ref, axis=1)
         a_all.append(a)
         b_all.append(b)
-    return np.array(a_all).reshape(-1, len(p_ref), 3), np.array(b_all).reshape(-1, len(p_ref))
+        gap.append(dist - R)
+    J, n = len(scenario.obstacles), len(p_ref)
+    return (
+        np.array(a_all).reshape(J, n, 3),
+        np.array(b_all).reshape(J, n),
+        np.array(gap).reshape(J, n),
+    )
 
 
-def _stage_shift(n_stages: int, width: int, base: int = 0) -> np.ndarray:
-    """Index of stage i + 1 for each entry of a (n_stages, width) block; -1 for the last."""
-    idx = base + np.arange(n_stages * width).reshape(n_stages, width)
-    out = np.full_like(idx, -1)
-    out[:-1] = idx[1:]
-    return out.ravel()
-
-
-def tracking_qp(
+def node_layout(
     scenario: Scenario,
     config: ScpConfig,
     x_ref: np.ndarray,
@@ -165,84 +198,38 @@ def tracking_qp(
     horizon: int,
     margin: float,
     settings: AdmmSettings,
-) -> QpData:
+) -> NodeLayout:
     """The subproblem linearised about the reference (H + 1 nodes, H <= horizon), towards the
-    reference's last state (soft terminal), with `margin` added to every obstacle radius."""
+    reference's last state (soft terminal), `margin` added to every obstacle radius."""
     _check_supported(scenario)
     x_ref, u_ref = np.asarray(x_ref, dtype=float), np.asarray(u_ref, dtype=float)
-    H, Hm, c = len(x_ref) - 1, horizon, config
+    H, Hm, c, s = len(x_ref) - 1, horizon, config, settings
     if not 1 <= H <= Hm:
         raise ValueError(f"reference of {H} intervals for horizon {Hm}")
     K = Hm + 1
-    nv = (NX + NU) * K
-    Pn, J = c.points_per_interval, len(scenario.obstacles)
+    nv = NT * K
     X = np.arange(NX * K).reshape(K, NX)  # full-vector index of each state entry
     U = NX * K + np.arange(NU * K).reshape(K, NU)
     x_lo, x_hi = np.asarray(scenario.x_min, float), np.asarray(scenario.x_max, float)
     u_lo, u_hi = np.asarray(scenario.u_min, float), np.asarray(scenario.u_max, float)
+    v_keys = [("x", i, a) for i in range(K) for a in range(NX)]
+    v_keys += [("u", i, a) for i in range(K) for a in range(NU)]
 
-    # Quadratic terms over the full vector: 1/2 v'Pv + q'v.
-    P = np.ones(nv)
-    q = np.zeros(nv)
+    # Quadratic terms over the full vector: 1/2 v'Pv + q'v; the full reference v_ref.
+    P, q, v_ref = np.ones(nv), np.zeros(nv), np.zeros(nv)
     for i in range(H + 1):
-        P[X[i]], q[X[i]] = 2 * c.w_trust, -2 * c.w_trust * x_ref[i]
-        P[U[i]], q[U[i]] = 2 * c.w_trust, -2 * c.w_trust * u_ref[i]
+        P[X[i]], q[X[i]], v_ref[X[i]] = 2 * c.w_trust, -2 * c.w_trust * x_ref[i], x_ref[i]
+        P[U[i]], q[U[i]], v_ref[U[i]] = 2 * c.w_trust, -2 * c.w_trust * u_ref[i], u_ref[i]
     P[X[H]] += 2 * c.w_terminal
     q[X[H]] += -2 * c.w_terminal * x_ref[H]
-
-    # Rows over the full vector: G v + g0.
-    step = foh_map(scenario)
-    dyn = np.zeros((Hm, NX, nv))
-    dyn_g = np.zeros((Hm, NX))
-    fuel = np.zeros((Hm, NU, nv))
-    trust = np.zeros((Hm, 3, nv))
-    trust_g = np.zeros((Hm, 3))
-    for i in range(H):
-        dyn[i][:, X[i + 1]] = np.eye(NX)
-        dyn[i][:, X[i]] = -step.A
-        dyn[i][:, U[i]] = -step.B_minus
-        dyn[i][:, U[i + 1]] = -step.B_plus
-        dyn_g[i] = -step.z
-        fuel[i][:, U[i]] = np.eye(NU)
-        trust[i][:, X[i + 1][:3]] = np.eye(3)
-        trust_g[i] = -x_ref[i + 1, :3]
-
-    taus = scenario.dt * np.arange(1, Pn + 1) / (Pn + 1)
-    intra = intra_interval_maps(scenario, taus)
-    n_pts = K + Hm * Pn
-    pos = np.zeros((n_pts, 3, nv))  # positions at nodes, then (tau j, interval i)
-    off = np.zeros((n_pts, 3))
-    active = np.zeros(n_pts, bool)
-    p_ref = np.zeros((n_pts, 3))
+    lo_v, hi_v = np.full(nv, -BIG), np.full(nv, BIG)
     for i in range(H + 1):
-        pos[i][:, X[i][:3]] = np.eye(3)
-        active[i] = True
-        p_ref[i] = x_ref[i, :3]
-    for j in range(Pn):
-        for i in range(H):
-            r = K + j * Hm + i
-            pos[r][:, X[i]] = intra.A[j, :3]
-            pos[r][:, U[i]] = intra.B_minus[j, :3]
-            pos[r][:, U[i + 1]] = intra.B_plus[j, :3]
-            off[r] = intra.z[j, :3]
-            active[r] = True
-            p_ref[r] = (
-                intra.A[j, :3] @ x_ref[i]
-                + intra.B_minus[j, :3] @ u_ref[i]
-                + intra.B_plus[j, :3] @ u_ref[i + 1]
-                + off[r]
-            )
-    obs_a, obs_b = _obstacle_rows(scenario, c, p_ref[active], margin)
-    obs = np.zeros((J, n_pts, nv))
-    b = np.full((J, n_pts), -BIG)
-    for jj in range(J):
-        obs[jj][active] = np.einsum("pa,pav->pv", obs_a[jj], pos[active])
-        b[jj][active] = obs_b[jj] - np.sum(obs_a[jj] * off[active], axis=1)
+        lo_v[X[i]], hi_v[X[i]], lo_v[U[i]], hi_v[U[i]] = x_lo, x_hi, u_lo, u_hi
 
-    # Elimination: X_0 = x_obs, pinned state components at their bound, the rest free.
+    # Elimination: X_0 = x_obs, U_0 = u_prev, pinned state components at their bound.
     fixed = np.zeros(nv, bool)
     e0 = np.zeros(nv)
-    fixed[X[0]] = True
+    fixed[X[0]] = fixed[U[0]] = True
     pinned = x_lo == x_hi
     for i in range(1, K):
         fixed[X[i][pinned]] = True
@@ -251,93 +238,198 @@ def tracking_qp(
     n = len(free)
     S = np.zeros((nv, n))
     S[free, np.arange(n)] = 1.0
-    T = np.zeros((nv, NX))
-    T[X[0], np.arange(NX)] = 1.0
+    T = np.zeros((nv, NT))
+    T[np.concatenate([X[0], U[0]]), np.arange(NT)] = 1.0
 
-    G = np.concatenate(
-        [dyn.reshape(-1, nv), fuel.reshape(-1, nv), trust.reshape(-1, nv), obs.reshape(-1, nv)]
+    def rows(G: np.ndarray, g0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rows G v + g0 over the full vector as (A, c0, C) over (x, theta)."""
+        return G @ S, G @ e0 + g0, G @ T
+
+    step = foh_map(scenario)
+    dyn, dyn_g = np.zeros((Hm, NX, nv)), np.zeros((Hm, NX))
+    for i in range(H):
+        dyn[i][:, X[i + 1]] = np.eye(NX)
+        dyn[i][:, X[i]] = -step.A
+        dyn[i][:, U[i]] = -step.B_minus
+        dyn[i][:, U[i + 1]] = -step.B_plus
+        dyn_g[i] = -step.z
+    fuel = np.zeros((Hm - 1, NU, nv))
+    for i in range(1, H):
+        fuel[i - 1][:, U[i]] = np.eye(NU)
+    trust, trust_g = np.zeros((Hm, 3, nv)), np.zeros((Hm, 3))
+    for i in range(H):
+        trust[i][:, X[i + 1][:3]] = np.eye(3)
+        trust_g[i] = -x_ref[i + 1, :3]
+
+    # Box rows on the free entries: solved where the reference is near a bound, else checked.
+    is_u = np.zeros(nv, bool)
+    is_u[U.ravel()] = True
+    near = (np.minimum(v_ref - lo_v, hi_v - v_ref) < s.box_reach)[free] | is_u[free]
+    bounded = (lo_v > -BIG)[free]
+    eye = np.eye(nv)[free]
+
+    # Obstacle rows at nodes 1..H and the inner points of intervals 0..H-1.
+    Pn = c.points_per_interval
+    intra = intra_interval_maps(scenario, scenario.dt * np.arange(1, Pn + 1) / (Pn + 1))
+    pts, keys = [], []
+    for i in range(1, H + 1):
+        G = np.zeros((3, nv))
+        G[:, X[i][:3]] = np.eye(3)
+        pts.append((G, np.zeros(3)))
+        keys.append(("node", i))
+    for j in range(Pn):
+        for i in range(H):
+            G = np.zeros((3, nv))
+            G[:, X[i]], G[:, U[i]], G[:, U[i + 1]] = (
+                intra.A[j, :3],
+                intra.B_minus[j, :3],
+                intra.B_plus[j, :3],
+            )
+            pts.append((G, intra.z[j, :3]))
+            keys.append(("inner", j, i))
+    p_ref = np.array([G @ v_ref + g for G, g in pts])
+    obs_a, obs_b, gap = _obstacle_rows(scenario, c, p_ref, margin)
+    obs_G = np.einsum("jpa,pav->jpv", obs_a, np.array([G for G, _ in pts]))
+    obs_g0 = np.einsum("jpa,pa->jp", obs_a, np.array([g for _, g in pts]))
+
+    blocks = {
+        "dyn": (*rows(dyn.reshape(-1, nv), dyn_g.ravel()), None, None),
+        "fuel": (*rows(fuel.reshape(-1, nv), np.zeros(fuel.shape[0] * NU)), None, None),
+        "trust": (*rows(trust.reshape(-1, nv), trust_g.ravel()), None, None),
+    }
+    box_A, box_c0, box_C = rows(eye[near & bounded], np.zeros(int(np.sum(near & bounded))))
+    blocks["box"] = (box_A, box_c0, box_C, lo_v[free][near & bounded], hi_v[free][near & bounded])
+    solved = (gap < s.obstacle_reach).ravel()
+    o_A, o_c0, o_C = rows(obs_G.reshape(-1, nv), obs_g0.ravel())
+    blocks["obs"] = (o_A[solved], o_c0[solved], o_C[solved], obs_b.ravel()[solved], None)
+    chk_box = ~near & bounded
+    b_A, b_c0, b_C = rows(eye[chk_box], np.zeros(int(np.sum(chk_box))))
+    blocks["chk"] = (
+        np.concatenate([b_A, o_A[~solved]]),
+        np.concatenate([b_c0, o_c0[~solved]]),
+        np.concatenate([b_C, o_C[~solved]]),
+        np.concatenate([lo_v[free][chk_box], obs_b.ravel()[~solved]]),
+        np.concatenate([hi_v[free][chk_box], np.full(int(np.sum(~solved)), BIG)]),
     )
-    g0 = np.concatenate([dyn_g.ravel(), np.zeros(Hm * NU), trust_g.ravel(), np.zeros(J * n_pts)])
-    n_dyn, n_fuel, n_trust = Hm * NX, Hm * NU, Hm * 3
-    n_head = n_dyn + n_fuel + n_trust
-    A = np.concatenate([(G @ S)[:n_head], np.eye(n), (G @ S)[n_head:]])
-    c0 = np.concatenate([(G @ e0 + g0)[:n_head], np.zeros(n), (G @ e0 + g0)[n_head:]])
-    Cx = np.concatenate([(G @ T)[:n_head], np.zeros((n, NX)), (G @ T)[n_head:]])
+    obs_keys = [("obs", j, *k) for j in range(len(scenario.obstacles)) for k in keys]
+    row_keys = {
+        "dyn": [("dyn", i, a) for i in range(Hm) for a in range(NX)],
+        "fuel": [("fuel", i, a) for i in range(1, Hm) for a in range(NU)],
+        "trust": [("trust", i, a) for i in range(Hm) for a in range(3)],
+        "box": [v_keys[f] for f in free[near & bounded]],
+        "obs": [k for k, keep in zip(obs_keys, solved) if keep],
+    }
+    v_guess = np.where(fixed, 0.0, v_ref)
+    arrays = dict(P=P[free], q=q[free], S=S, T=T, e0=e0, x_guess=v_guess[free])
+    arrays["theta_lo"] = np.concatenate([x_lo, u_lo])
+    arrays["theta_hi"] = np.concatenate([x_hi, u_hi])
+    for name, (A_, c0_, C_, lo_, hi_) in blocks.items():
+        arrays |= {f"{name}_A": A_, f"{name}_c0": c0_, f"{name}_C": C_}
+        if lo_ is not None:
+            arrays[f"{name}_lo"] = lo_
+        if hi_ is not None:
+            arrays[f"{name}_hi"] = hi_
+    return NodeLayout(arrays=arrays, x_keys=[v_keys[f] for f in free], row_keys=row_keys)
 
-    bounds_lo = np.full(nv, -BIG)
-    bounds_hi = np.full(nv, BIG)
-    for i in range(H + 1):
-        bounds_lo[X[i]], bounds_hi[X[i]] = x_lo, x_hi
-        bounds_lo[U[i]], bounds_hi[U[i]] = u_lo, u_hi
+
+def _shift(keys: list, previous: list) -> np.ndarray:
+    """For each key (kind, stage, ...), the index of (kind, stage + 1, ...) in `previous`."""
+    where = {k: i for i, k in enumerate(previous) if k is not None}
+    out = [where.get((k[0], k[1] + 1, *k[2:]) if k[0] != "obs" else _obs_next(k), -1) for k in keys]
+    return np.asarray(out, dtype=int) if out else np.zeros(0, dtype=int)
+
+
+def _obs_next(key: tuple) -> tuple:
+    """The key of the same obstacle point at the previous node (its stage one higher)."""
+    _, j, kind, *rest = key
+    if kind == "node":
+        return ("obs", j, "node", rest[0] + 1)
+    return ("obs", j, "inner", rest[0], rest[1] + 1)
+
+
+def _pad(arrays: dict[str, np.ndarray], name: str, size: int) -> tuple:
+    """Block `name`'s (A, c0, C) padded with inert zero rows to `size` rows, and the count."""
+    A, c0, C = arrays[f"{name}_A"], arrays[f"{name}_c0"], arrays[f"{name}_C"]
+    extra = size - len(c0)
+    return (
+        np.concatenate([A, np.zeros((extra, A.shape[1]))]),
+        np.concatenate([c0, np.zeros(extra)]),
+        np.concatenate([C, np.zeros((extra, NT))]),
+        extra,
+    )
+
+
+def stack_layouts(
+    scenario: Scenario, config: ScpConfig, layouts: list[NodeLayout], settings: AdmmSettings
+) -> QpData:
+    """Pad every node's rows to common block sizes, form the shared factorisations and the
+    warm-start maps, and stack along a leading node axis."""
     s = settings
-    rho = np.concatenate(
-        [
-            np.full(n_dyn, s.rho_dyn),
-            np.full(n_fuel, s.rho_fuel),
-            np.full(n_trust, s.rho_trust),
-            np.full(n, s.rho_box),
-            np.full(J * n_pts, s.rho_obs),
-        ]
-    )
-    Px, qx = P[free], q[free]
-    M = np.diag(Px) + A.T @ (rho[:, None] * A)
-    Minv = np.linalg.solve(M, np.eye(n))
+    sizes = {b: max(len(lay.row_keys[b]) for lay in layouts) for b in ("box", "obs")}
+    n_chk = max(len(lay.arrays["chk_c0"]) for lay in layouts)
+    rho_of = dict(dyn=s.rho_dyn, fuel=s.rho_fuel, trust=s.rho_trust, box=s.rho_box, obs=s.rho_obs)
+    nodes, previous_keys, previous_x = [], None, None
+    for lay in layouts:
+        a = lay.arrays
+        n = len(a["P"])
 
-    v_guess = np.zeros(nv)
-    for i in range(H + 1):
-        v_guess[X[i]], v_guess[U[i]] = x_ref[i], u_ref[i]
-    v_guess[fixed] = 0.0
-
-    # Warm-start maps: stage i of this node is stage i + 1 of the previous node's solution.
-    v_shift = np.concatenate([_stage_shift(K, NX), _stage_shift(K, NU, NX * K)])
-    where_free = np.full(nv, -1)
-    where_free[free] = np.arange(n)
-    x_shift = np.where(v_shift[free] >= 0, where_free[v_shift[free]], -1)
-    obs_shift = []
-    for jj in range(J):
-        base = n_head + n + jj * n_pts
-        nodes = _stage_shift(K, 1, base)
-        inner = np.concatenate([_stage_shift(Hm, 1, base + K + j * Hm) for j in range(Pn)])
-        obs_shift.append(np.concatenate([nodes, inner]))
-    row_shift = np.concatenate(
-        [
-            _stage_shift(Hm, NX),
-            _stage_shift(Hm, NU, n_dyn),
-            _stage_shift(Hm, 3, n_dyn + n_fuel),
-            np.where(x_shift >= 0, n_head + x_shift, -1),
-            *obs_shift,
-        ]
-    )
-    return QpData(
-        K=jnp.asarray(Minv @ A.T),
-        kq=jnp.asarray(Minv @ qx),
-        A=jnp.asarray(A),
-        rho=jnp.asarray(rho),
-        c0=jnp.asarray(c0),
-        C=jnp.asarray(Cx),
-        P=jnp.asarray(Px),
-        q=jnp.asarray(qx),
-        lo=jnp.asarray(bounds_lo[free]),
-        hi=jnp.asarray(bounds_hi[free]),
-        obs_b=jnp.asarray(b.ravel()),
-        x_guess=jnp.asarray(v_guess[free]),
-        x0_lo=jnp.asarray(x_lo),
-        x0_hi=jnp.asarray(x_hi),
-        x0_ref=jnp.asarray(x_ref[0]),
-        S=jnp.asarray(S),
-        T=jnp.asarray(T),
-        e0=jnp.asarray(e0),
-        x_shift=jnp.asarray(x_shift),
-        row_shift=jnp.asarray(row_shift),
-        horizon=Hm,
-        n_dyn=n_dyn,
-        n_fuel=n_fuel,
-        n_trust=n_trust,
-        w_virtual=float(c.w_virtual),
-        w_fuel=float(c.w_fuel),
-        w_slack=float(c.w_slack),
-        trust_radius=float(c.trust_radius),
-    )
+        blocks, keys = [], []
+        for name in ("dyn", "fuel", "trust", "box", "obs"):
+            size = sizes.get(name, len(a[f"{name}_c0"]))
+            A_, c0_, C_, extra = _pad(a, name, size)
+            blocks.append((A_, c0_, C_, np.full(size, rho_of[name])))
+            keys += lay.row_keys[name] + [None] * extra
+        A = np.concatenate([b[0] for b in blocks])
+        rho = np.concatenate([b[3] for b in blocks])
+        extra_box = sizes["box"] - len(lay.row_keys["box"])
+        extra_obs = sizes["obs"] - len(lay.row_keys["obs"])
+        chk_A, chk_c0, chk_C, extra_chk = _pad(a, "chk", n_chk)
+        M = np.diag(a["P"]) + A.T @ (rho[:, None] * A)
+        Minv = np.linalg.solve(M, np.eye(n))
+        x_shift = np.zeros(n, int) - 1 if previous_x is None else _shift(lay.x_keys, previous_x)
+        row_shift = np.zeros(len(keys), int) - 1
+        if previous_keys is not None:
+            row_shift = _shift([k if k is not None else ("pad", -9) for k in keys], previous_keys)
+        nodes.append(
+            QpData(
+                K=jnp.asarray(Minv @ A.T),
+                kq=jnp.asarray(Minv @ a["q"]),
+                A=jnp.asarray(A),
+                outer=jnp.asarray(np.einsum("ra,rb->rab", A, A).reshape(len(A), -1)),
+                rho=jnp.asarray(rho),
+                c0=jnp.asarray(np.concatenate([b[1] for b in blocks])),
+                C=jnp.asarray(np.concatenate([b[2] for b in blocks])),
+                P=jnp.asarray(a["P"]),
+                q=jnp.asarray(a["q"]),
+                lo=jnp.asarray(np.concatenate([a["box_lo"], np.full(extra_box, -BIG)])),
+                hi=jnp.asarray(np.concatenate([a["box_hi"], np.full(extra_box, BIG)])),
+                obs_b=jnp.asarray(np.concatenate([a["obs_lo"], np.full(extra_obs, -BIG)])),
+                chk_A=jnp.asarray(chk_A),
+                chk_c0=jnp.asarray(chk_c0),
+                chk_C=jnp.asarray(chk_C),
+                chk_lo=jnp.asarray(np.concatenate([a["chk_lo"], np.full(extra_chk, -BIG)])),
+                chk_hi=jnp.asarray(np.concatenate([a["chk_hi"], np.full(extra_chk, BIG)])),
+                x_guess=jnp.asarray(a["x_guess"]),
+                theta_lo=jnp.asarray(a["theta_lo"]),
+                theta_hi=jnp.asarray(a["theta_hi"]),
+                S=jnp.asarray(a["S"]),
+                T=jnp.asarray(a["T"]),
+                e0=jnp.asarray(a["e0"]),
+                x_shift=jnp.asarray(x_shift),
+                row_shift=jnp.asarray(row_shift),
+                horizon=(len(a["e0"]) // NT) - 1,
+                n_dyn=len(a["dyn_c0"]),
+                n_fuel=len(a["fuel_c0"]),
+                n_trust=len(a["trust_c0"]),
+                n_box=sizes["box"],
+                w_virtual=float(config.w_virtual),
+                w_fuel=float(config.w_fuel),
+                w_slack=float(config.w_slack),
+                trust_radius=float(config.trust_radius),
+            )
+        )
+        previous_keys, previous_x = keys, lay.x_keys
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *nodes)
 
 
 def project_l1_ball(v: jax.Array, radius: float) -> jax.Array:
@@ -356,8 +448,8 @@ def _blocks(data: QpData, v: jax.Array) -> tuple[jax.Array, ...]:
     i1 = data.n_dyn
     i2 = i1 + data.n_fuel
     i3 = i2 + data.n_trust
-    i4 = i3 + data.P.shape[-1]
-    return v[:i1], v[i1:i2], v[i2:i3], v[i3:i4], v[i4:]
+    i4 = i3 + data.n_box
+    return v[..., :i1], v[..., i1:i2], v[..., i2:i3], v[..., i3:i4], v[..., i4:]
 
 
 def prox(data: QpData, v: jax.Array) -> jax.Array:
@@ -377,46 +469,211 @@ def prox(data: QpData, v: jax.Array) -> jax.Array:
     return jnp.concatenate([dyn, f.ravel(), trust, box, obs])
 
 
-def row_offset(data: QpData, x_obs: jax.Array) -> jax.Array:
-    """c = c0 + C x_obs (m,)."""
-    return data.c0 + data.C @ x_obs
+def row_offset(data: QpData, theta: jax.Array) -> jax.Array:
+    """c = c0 + C theta (m,)."""
+    return data.c0 + data.C @ theta
 
 
-def feasible(data: QpData, x_obs: jax.Array, tol: float) -> jax.Array:
-    """Whether the rows on X_0 alone (its box, its trust row) hold for x_obs."""
-    box = jnp.all((x_obs >= data.x0_lo - tol) & (x_obs <= data.x0_hi + tol))
-    trust = jnp.sum(jnp.abs(x_obs[:3] - data.x0_ref[:3])) <= data.trust_radius + tol
-    return box & trust
+def feasible(data: QpData, theta: jax.Array, tol: float) -> jax.Array:
+    """Whether x_obs and u_prev satisfy their boxes, the only hard rows x cannot repair."""
+    return jnp.all((theta >= data.theta_lo - tol) & (theta <= data.theta_hi + tol))
 
 
-def cold_state(data: QpData, x_obs: jax.Array) -> AdmmState:
+def cold_state(data: QpData, theta: jax.Array) -> AdmmState:
     """Start from the reference: z the prox of its rows, y zero."""
-    r = data.A @ data.x_guess + row_offset(data, x_obs)
+    r = data.A @ data.x_guess + row_offset(data, theta)
     return AdmmState(z=prox(data, r), y=jnp.zeros_like(r))
 
 
-def shifted_state(data: QpData, x_obs: jax.Array, previous: QpSolution) -> AdmmState:
-    """Warm start from the previous node's solution moved one stage forward; entries without a
-    predecessor (the last stage) start from the reference."""
+def shifted_state(data: QpData, theta: jax.Array, previous: QpSolution) -> AdmmState:
+    """Warm start from the previous node's polished solution moved one stage forward; entries
+    without a predecessor start from the reference, their duals at zero."""
     x = jnp.where(data.x_shift >= 0, previous.x[data.x_shift], data.x_guess)
-    r = data.A @ x + row_offset(data, x_obs)
+    r = data.A @ x + row_offset(data, theta)
     has = data.row_shift >= 0
-    z = jnp.where(has, previous.state.z[data.row_shift], prox(data, r))
     y = jnp.where(has, previous.state.y[data.row_shift], 0.0)
-    return AdmmState(z=z, y=y)
+    return AdmmState(z=prox(data, r + y / data.rho), y=y)
 
 
-def residuals(data: QpData, x: jax.Array, c: jax.Array, state: AdmmState):
-    """(primal, dual) max-norm residuals of an iterate."""
-    prim = jnp.max(jnp.abs(data.A @ x + c - state.z))
-    dual = jnp.max(jnp.abs(data.P * x + data.q + data.A.T @ state.y))
-    return prim, dual
+def _unrolled_cholesky_solve(M: jax.Array, b: jax.Array) -> jax.Array:
+    """Solve M x = b for a small SPD M (n, n) with scalar operations (vectorises under vmap)."""
+    n = b.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = jnp.sqrt(M[j, j] - sum((L[j][k] ** 2 for k in range(j)), 0.0))
+        L[j][j] = d
+        for i in range(j + 1, n):
+            L[i][j] = (M[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), 0.0)) / d
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - sum((L[i][k] * y[k] for k in range(i)), 0.0)) / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), 0.0)) / L[i][i]
+    return jnp.stack(x)
 
 
-def solve(data: QpData, x_obs: jax.Array, start: AdmmState, settings: AdmmSettings) -> QpSolution:
-    """ADMM from `start` for one sample; vmap it over samples with `data` shared."""
+def _polish_step(
+    data: QpData,
+    x: jax.Array,
+    c: jax.Array,
+    y: jax.Array,
+    settings: AdmmSettings,
+    dyn_equal: bool | jax.Array = False,
+) -> tuple[jax.Array, jax.Array]:
+    """One Newton step on the active set that the pair (x, y) identifies; returns the new
+    x and duals. Equalities (dyn rows at zero, box rows at a bound, a trust face) are held by
+    an augmented Lagrangian whose multipliers start at y. `dyn_equal`: every dynamics row is
+    held at zero (no virtual control), whatever the pair says; a wrong guess there shows in
+    the duals (|y| > w_virtual), and the next step of a chain corrects it."""
+    sig = settings.sigma
+    r = data.A @ x + c
+    v = r + y / data.rho
+    dyn, fuel, trust, box, obs = _blocks(data, r)
+    v_dyn, _, v_trust, v_box, v_obs = _blocks(data, v)
+    y_dyn, _, y_trust, y_box, _ = _blocks(data, y)
+    # dyn: zero where the soft threshold zeroes it, else the l1 slope
+    eq = jnp.abs(v_dyn) * data.rho[: data.n_dyn] <= data.w_virtual
+    eq = eq | dyn_equal
+    g_dyn = jnp.where(eq, y_dyn + sig * dyn, data.w_virtual * jnp.sign(v_dyn))
+    h_dyn = jnp.where(eq, sig, 0.0)
+    # box: at the bound it leaves, else free
+    target = jnp.clip(v_box, data.lo, data.hi)
+    at = target != v_box
+    g_box = jnp.where(at, y_box + sig * (box - target), 0.0)
+    h_box = jnp.where(at, sig, 0.0)
+    # obstacles: the quadratic hinge where the row is below b
+    below = v_obs < data.obs_b
+    g_obs = jnp.where(below, -2.0 * data.w_slack * (data.obs_b - obs), 0.0)
+    h_obs = jnp.where(below, 2.0 * data.w_slack, 0.0)
+    # trust: on the face of the l1 ball its projection lands on
+    vt = v_trust.reshape(-1, 3)
+    face = jnp.sign(project_l1_ball(vt, data.trust_radius))
+    on = jnp.sum(jnp.abs(vt), axis=1) > data.trust_radius
+    mu = jnp.sum(face * y_trust.reshape(-1, 3), axis=1) / jnp.maximum(jnp.sum(face**2, axis=1), 1.0)
+    excess = jnp.sum(face * trust.reshape(-1, 3), axis=1) - data.trust_radius
+    g_trust = jnp.where(on, mu + sig * excess, 0.0)[:, None] * face
+    # fuel: the norm's gradient and Hessian
+    f = fuel.reshape(-1, NU)
+    fn = jnp.maximum(jnp.linalg.norm(f, axis=1, keepdims=True), 1e-300)
+    u_hat = f / fn
+    g_fuel = data.w_fuel * u_hat
+    h_fuel = data.w_fuel * (jnp.eye(NU) - u_hat[:, :, None] * u_hat[:, None, :]) / fn[:, :, None]
+
+    zeros = jnp.zeros(data.n_fuel + data.n_trust)
+    h = jnp.concatenate([h_dyn, zeros, h_box, h_obs])
+    grad_rows = jnp.concatenate([g_dyn, g_fuel.ravel(), g_trust.ravel(), g_box, g_obs])
+    n = x.shape[-1]
+    M = jnp.diag(data.P) + (h @ data.outer).reshape(n, n)
+    i1, i2 = data.n_dyn, data.n_dyn + data.n_fuel
+    A_f = data.A[i1:i2].reshape(-1, NU, n)
+    M = M + jnp.einsum("kan,kab,kbm->nm", A_f, h_fuel, A_f)
+    A_t = data.A[i2 : i2 + data.n_trust].reshape(-1, 3, n)
+    w_t = jnp.einsum("ka,kan->kn", face, A_t)
+    M = M + sig * jnp.einsum("k,kn,km->nm", on.astype(x.dtype), w_t, w_t)
+    grad = data.P * x + data.q + data.A.T @ grad_rows
+    x_new = x - _unrolled_cholesky_solve(M, grad)
+
+    # Duals at the new point, from the same models.
+    r = data.A @ x_new + c
+    dyn, fuel, trust, box, obs = _blocks(data, r)
+    f = fuel.reshape(-1, NU)
+    excess = jnp.sum(face * trust.reshape(-1, 3), axis=1) - data.trust_radius
+    y_new = jnp.concatenate(
+        [
+            jnp.where(eq, y_dyn + sig * dyn, data.w_virtual * jnp.sign(v_dyn)),
+            (
+                data.w_fuel * f / jnp.maximum(jnp.linalg.norm(f, axis=1, keepdims=True), 1e-300)
+            ).ravel(),
+            (jnp.where(on, mu + sig * excess, 0.0)[:, None] * face).ravel(),
+            jnp.where(at, y_box + sig * (box - target), 0.0),
+            jnp.where(below, -2.0 * data.w_slack * (data.obs_b - obs), 0.0),
+        ]
+    )
+    return x_new, y_new
+
+
+def residuals(
+    data: QpData, x: jax.Array, c: jax.Array, y: jax.Array, settings: AdmmSettings
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(primal, dual) max-norm optimality residuals of a pair (x, y) and whether both are
+    within tolerance: y is a subgradient of g at Ax + c iff Ax + c = prox(Ax + c + y / rho)."""
+    r = data.A @ x + c
+    prim = jnp.max(jnp.abs(r - prox(data, r + y / data.rho)))
+    Px, Aty = data.P * x, data.A.T @ y
+    dual = jnp.max(jnp.abs(Px + data.q + Aty))
     s = settings
-    c = row_offset(data, x_obs)
+    scale_p = jnp.maximum(jnp.max(jnp.abs(r)), 1.0)
+    scale_d = jnp.maximum(jnp.max(jnp.abs(jnp.concatenate([Px, Aty, data.q]))), 1.0)
+    ok = (prim <= s.eps_abs + s.eps_rel * scale_p) & (dual <= s.eps_abs + s.eps_rel * scale_d)
+    return prim, dual, ok
+
+
+def _score(
+    data: QpData, x: jax.Array, c: jax.Array, y: jax.Array, settings: AdmmSettings
+) -> jax.Array:
+    """The combined residual: max of primal and dual residual over their tolerances (<= 1:
+    converged); +inf where not finite."""
+    s = settings
+    r = data.A @ x + c
+    prim = jnp.max(jnp.abs(r - prox(data, r + y / data.rho)))
+    Px, Aty = data.P * x, data.A.T @ y
+    dual = jnp.max(jnp.abs(Px + data.q + Aty))
+    scale_p = jnp.maximum(jnp.max(jnp.abs(r)), 1.0)
+    scale_d = jnp.maximum(jnp.max(jnp.abs(jnp.concatenate([Px, Aty, data.q]))), 1.0)
+    score = jnp.maximum(
+        prim / (s.eps_abs + s.eps_rel * scale_p), dual / (s.eps_abs + s.eps_rel * scale_d)
+    )
+    return jnp.where(jnp.isfinite(score), score, jnp.inf)
+
+
+def _keep_better(
+    best: tuple[jax.Array, jax.Array, jax.Array], x: jax.Array, y: jax.Array, score: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """`best` (x, y, score), replaced by (x, y, score) where that scores lower."""
+    better = score < best[2]
+    return (
+        jnp.where(better, x, best[0]),
+        jnp.where(better, y, best[1]),
+        jnp.where(better, score, best[2]),
+    )
+
+
+def _polish(
+    data: QpData,
+    x: jax.Array,
+    c: jax.Array,
+    y: jax.Array,
+    settings: AdmmSettings,
+    best: tuple[jax.Array, jax.Array, jax.Array],
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Safeguarded polish from the ADMM pair (x, y): two chains of `polish_steps` active-set
+    Newton steps, one with the active set ADMM's pair identifies, one with every dynamics row
+    held at zero first. Every point of either chain is scored; `best` (x, y, score) is kept
+    unless a point reduces the combined residual, so a wrong active-set guess never replaces
+    a better iterate (a chain goes on from its own point: later steps correct the guess)."""
+    P = settings.polish_steps
+
+    def step(j, carry):
+        xp, yp, best = carry
+        restart = (j % P) == 0
+        xp, yp = jnp.where(restart, x, xp), jnp.where(restart, y, yp)
+        xp, yp = _polish_step(data, xp, c, yp, settings, dyn_equal=j == P)
+        return xp, yp, _keep_better(best, xp, yp, _score(data, xp, c, yp, settings))
+
+    if P == 0:
+        return best
+    return jax.lax.fori_loop(0, 2 * P, step, (x, y, best))[2]
+
+
+def solve(data: QpData, theta: jax.Array, start: AdmmState, settings: AdmmSettings) -> QpSolution:
+    """ADMM from `start` for one sample, then the safeguarded polish; while the best pair is
+    still above tolerance, up to `retry_rounds` rounds of `retry_iterations` more ADMM
+    iterations (from the ADMM iterate, never from a polished point) and another polish. The
+    pair returned is the best scored of all (ADMM iterates included); vmap over samples,
+    `data` shared. Under vmap a round runs while any sample of the batch needs it."""
+    s = settings
+    c = row_offset(data, theta)
 
     def x_step(state: AdmmState) -> jax.Array:
         return data.K @ (data.rho * (state.z - c) - state.y) - data.kq
@@ -426,34 +683,37 @@ def solve(data: QpData, x_obs: jax.Array, start: AdmmState, settings: AdmmSettin
         z = prox(data, r + state.y / data.rho)
         return AdmmState(z=z, y=state.y + data.rho * (r - z))
 
-    def chunk(carry):
-        state, it, _, _ = carry
-        state = jax.lax.fori_loop(0, s.check_every, iterate, state)
-        prim, dual = residuals(data, x_step(state), c, state)
-        return state, it + s.check_every, prim, dual
+    def round_(carry):
+        state, best, rounds = carry
+        n_iter = jnp.where(rounds == 0, s.iterations, s.retry_iterations)
+        state = jax.lax.fori_loop(0, n_iter, iterate, state)
+        x, y = x_step(state), state.y
+        best = _keep_better(best, x, y, _score(data, x, c, y, s))
+        return state, _polish(data, x, c, y, s, best), rounds + 1
 
-    def running(carry):
-        _, it, prim, dual = carry
-        done = (prim <= s.eps_prim) & (dual <= s.eps_dual)
-        return (it < s.max_iter) & ~done
+    def pending(carry):
+        _, best, rounds = carry
+        return (rounds == 0) | ((rounds <= s.retry_rounds) & (best[2] > 1.0))
 
-    inf = jnp.asarray(jnp.inf)
-    state, it, _, _ = jax.lax.while_loop(running, chunk, (start, 0, inf, inf))
-    x = x_step(state)
-    prim, dual = residuals(data, x, c, state)
+    x0 = x_step(start)
+    best = (x0, start.y, jnp.asarray(jnp.inf, dtype=x0.dtype))
+    _, best, _ = jax.lax.while_loop(pending, round_, (start, best, jnp.asarray(0)))
+    x, y, _ = best
+    prim, dual, ok = residuals(data, x, c, y, s)
+    chk = data.chk_A @ x + data.chk_c0 + data.chk_C @ theta
+    held = jnp.all((chk >= data.chk_lo - s.feas_tol) & (chk <= data.chk_hi + s.feas_tol))
     return QpSolution(
         x=x,
-        state=state,
+        state=AdmmState(z=data.A @ x + c, y=y),
         prim_res=prim,
         dual_res=dual,
-        iterations=it,
-        converged=(prim <= s.eps_prim) & (dual <= s.eps_dual),
-        feasible=feasible(data, x_obs, s.feas_tol),
+        converged=ok & held,
+        feasible=feasible(data, theta, s.feas_tol),
     )
 
 
-def unpack(data: QpData, x: jax.Array, x_obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+def unpack(data: QpData, x: jax.Array, theta: jax.Array) -> tuple[jax.Array, jax.Array]:
     """States (H + 1, 6) and controls (H + 1, 3) of the padded horizon from x."""
-    v = data.S @ x + data.T @ x_obs + data.e0
+    v = data.S @ x + data.T @ theta + data.e0
     K = data.horizon + 1
     return v[: NX * K].reshape(K, NX), v[NX * K :].reshape(K, NU)

@@ -2,15 +2,17 @@
 
 At node k each sample solves the subproblem of `jaxscp.strategies.replanning.TrackingScp`
 (from its observed state towards the nominal node k + H, H = min(horizon, N - k), linearised
-about the nominal, radii inflated by `margin`) with the batched ADMM of `jaxscp.batched.qp`,
-applies the solution's first ramp U_0 -> U_1 (saturated) and is propagated by the one simulator.
-The shrinking horizon near the end is handled by padding every node to `horizon` stages with
-inactive ones, so one `lax.scan` runs over all nodes, vmapped over samples. Each node's matrices
-are shared by all samples; every solve is warm-started from the previous node's solution.
+about the nominal, radii inflated by `margin`, the first force fixed to the one the previous
+ramp ended on) with the batched solver of `jaxscp.batched.qp`, applies the ramp u_prev -> U_1
+(saturated) and is propagated by the one simulator. The shrinking horizon near the end is
+handled by padding every node to `horizon` stages, so one `lax.scan` runs over all nodes,
+vmapped over samples. Each node's matrices are shared by all samples; every solve is
+warm-started from the previous node's polished solution and duals.
 
-A solve that is infeasible (X_0's box or trust row violated) or does not reach tolerance is
-never applied: the sample flies the nominal ramp for that interval (as `TrackingScp` does when
-the solver fails), the node's flags record it and `failed_node` names the first such node.
+A solve that is infeasible (the observed state or the held force outside its box) or does not
+reach tolerance is never applied: as `TrackingScp` does on a solver failure, the sample flies
+u_prev -> nominal u_{k+1} for that interval (the next node holds that force), the node's flags
+record it and `failed_node` names the first such node.
 """
 
 from __future__ import annotations
@@ -27,9 +29,10 @@ from jaxscp.batched.qp import (
     QpData,
     QpSolution,
     cold_state,
+    node_layout,
     shifted_state,
     solve,
-    tracking_qp,
+    stack_layouts,
     unpack,
 )
 from jaxscp.config import Scenario, ScpConfig
@@ -45,11 +48,10 @@ class TrackingFlights:
     x: jax.Array  # (n, N + 1, 6), node states
     u_start: jax.Array  # (n, N, 3), N, applied (saturated) ramp start
     u_end: jax.Array  # (n, N, 3), N, applied ramp end
-    path: jax.Array  # (n, N * S + 1, 6), states at every sub-step boundary
-    saturated: jax.Array  # (n, N), bool
-    prim_res: jax.Array  # (n, N), ADMM primal residual of each node's solve
+    path: jax.Array  # (n, N * S + 1, 6), states at every sub-step boundary, the start included
+    saturated: jax.Array  # (n,), bool: some applied force was clipped
+    prim_res: jax.Array  # (n, N), primal optimality residual of each node's polished solve
     dual_res: jax.Array  # (n, N)
-    iterations: jax.Array  # (n, N)
     converged: jax.Array  # (n, N), bool: the solve reached tolerance
     feasible: jax.Array  # (n, N), bool: the subproblem was feasible
     failed_node: jax.Array  # (n,), first node whose solve was not applied; -1 if none
@@ -75,38 +77,36 @@ def tracking_problems(
     if not margin >= 0:
         raise ValueError(f"margin: must be >= 0, got {margin}")
     x, u = np.asarray(nominal.x, dtype=float), np.asarray(nominal.u, dtype=float)
-    nodes = []
+    layouts = []
     for k in range(N):
         H = min(horizon, N - k)
-        nodes.append(
-            tracking_qp(
-                scenario, config, x[k : k + H + 1], u[k : k + H + 1], horizon, margin, settings
-            )
-        )
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *nodes)
+        ref = (x[k : k + H + 1], u[k : k + H + 1])
+        layouts.append(node_layout(scenario, config, *ref, horizon, margin, settings))
+    return stack_layouts(scenario, config, layouts, settings)
 
 
 def _node(
     data: QpData,
     x_obs: jax.Array,
+    u_prev: jax.Array,
     previous: QpSolution,
     warm: jax.Array,
     wind: jax.Array,
-    u_nominal: tuple[jax.Array, jax.Array],
+    u_next: jax.Array,
     maps: SubstepMaps,
     settings: AdmmSettings,
 ):
-    """One sample at one node: solve, apply the first ramp (or the nominal's), propagate."""
-    cold, shifted = cold_state(data, x_obs), shifted_state(data, x_obs, previous)
+    """One sample at one node: solve, apply u_prev -> U_1 (or -> the nominal's), propagate."""
+    theta = jnp.concatenate([x_obs, u_prev])
+    cold, shifted = cold_state(data, theta), shifted_state(data, theta, previous)
     start = jax.tree_util.tree_map(lambda a, b: jnp.where(warm, a, b), shifted, cold)
-    sol = solve(data, x_obs, start, settings)
-    _, U = unpack(data, sol.x, x_obs)
+    sol = solve(data, theta, start, settings)
+    _, U = unpack(data, sol.x, theta)
     ok = sol.feasible & sol.converged
-    u_a = jnp.where(ok, U[0], u_nominal[0])
-    u_b = jnp.where(ok, U[1], u_nominal[1])
-    (u_a, sat_a), (u_b, sat_b) = saturate(u_a, maps), saturate(u_b, maps)
+    u_end = jnp.where(ok, U[1], u_next)
+    (u_a, sat_a), (u_b, sat_b) = saturate(u_prev, maps), saturate(u_end, maps)
     states = propagate_interval(x_obs, u_a, u_b, wind, maps)
-    return sol, ok, u_a, u_b, sat_a | sat_b, states
+    return sol, ok, u_end, u_a, u_b, sat_a | sat_b, states
 
 
 def fly_tracking(
@@ -117,34 +117,35 @@ def fly_tracking(
     maps: SubstepMaps,
     settings: AdmmSettings,
 ) -> TrackingFlights:
-    """Fly every sample from x0 (6,) through its wind (n, N, S, 3); `problems` from
-    `tracking_problems`, `nominal_u` (N + 1, 3) the nominal's controls (the fallback ramp)."""
+    """Fly every sample from x0 ((6,) or (n, 6)) through its wind (n, N, S, 3); `problems` from
+    `tracking_problems`, `nominal_u` (N + 1, 3) the nominal's controls (the first held force
+    and the fallback ramp ends)."""
     n, N = wind.shape[0], wind.shape[1]
-    node = jax.vmap(_node, in_axes=(None, 0, 0, 0, 0, None, None, None))
-    x_start = jnp.broadcast_to(jnp.asarray(x0, dtype=float), (n, x0.shape[-1]))
+    node = jax.vmap(_node, in_axes=(None, 0, 0, 0, 0, 0, None, None, None))
+    x_start = jnp.broadcast_to(jnp.asarray(x0, dtype=float), (n, 6))
     n_x, m = problems.P.shape[-1], problems.A.shape[-2]
     blank = QpSolution(
         x=jnp.zeros((n, n_x)),
         state=AdmmState(z=jnp.zeros((n, m)), y=jnp.zeros((n, m))),
         prim_res=jnp.zeros(n),
         dual_res=jnp.zeros(n),
-        iterations=jnp.zeros(n, int),
         converged=jnp.zeros(n, bool),
         feasible=jnp.zeros(n, bool),
     )
 
     def body(carry, xs):
-        x_obs, previous, warm = carry
-        data, w, ua, ub = xs
-        sol, ok, u_a, u_b, sat, states = node(
-            data, x_obs, previous, warm, w, (ua, ub), maps, settings
+        x_obs, u_prev, previous, warm = carry
+        data, w, u_next = xs
+        sol, ok, u_end, u_a, u_b, sat, states = node(
+            data, x_obs, u_prev, previous, warm, w, u_next, maps, settings
         )
-        flags = (sol.prim_res, sol.dual_res, sol.iterations, sol.converged, sol.feasible)
-        return (states[:, -1], sol, ok), (u_a, u_b, sat, states, *flags)
+        flags = (sol.prim_res, sol.dual_res, sol.converged, sol.feasible)
+        return (states[:, -1], u_end, sol, ok), (u_a, u_b, sat, states, *flags)
 
-    xs = (problems, jnp.swapaxes(wind, 0, 1), nominal_u[:-1], nominal_u[1:])
-    _, (u_a, u_b, sat, states, prim, dual, iters, conv, feas) = jax.lax.scan(
-        body, (x_start, blank, jnp.zeros(n, bool)), xs
+    u_first = jnp.broadcast_to(nominal_u[0], (n, 3))
+    xs = (problems, jnp.swapaxes(wind, 0, 1), nominal_u[1:])
+    _, (u_a, u_b, sat, states, prim, dual, conv, feas) = jax.lax.scan(
+        body, (x_start, u_first, blank, jnp.zeros(n, bool)), xs
     )
     states = jnp.swapaxes(states, 0, 1)  # (n, N, S, 6)
     ok = feas & conv  # (N, n)
@@ -155,14 +156,66 @@ def fly_tracking(
         u_start=jnp.swapaxes(u_a, 0, 1),
         u_end=jnp.swapaxes(u_b, 0, 1),
         path=jnp.concatenate([x_start[:, None], states.reshape(n, N * S, -1)], axis=1),
-        saturated=jnp.swapaxes(sat, 0, 1),
+        saturated=jnp.any(sat, axis=0),
         prim_res=prim.T,
         dual_res=dual.T,
-        iterations=iters.T,
         converged=conv.T,
         feasible=feas.T,
         failed_node=failed,
     )
 
 
-fly_tracking_jit = jax.jit(fly_tracking, static_argnames=("settings",))
+def fly_chunked(
+    problems: QpData,
+    nominal_u: jax.Array,
+    x0: jax.Array,
+    wind: jax.Array,
+    maps: SubstepMaps,
+    settings: AdmmSettings,
+) -> TrackingFlights:
+    """`fly_tracking` over chunks of `settings.chunk` samples in turn (each chunk's iterates
+    stay in cache); the batch is padded to whole chunks and cut back."""
+    n = wind.shape[0]
+    size = min(settings.chunk, n)
+    n_chunks = -(-n // size)
+    pad = n_chunks * size - n
+    x_all = jnp.broadcast_to(jnp.asarray(x0, dtype=float), (n, 6))
+    x_all = jnp.concatenate([x_all, jnp.broadcast_to(x_all[-1:], (pad, 6))])
+    w_all = jnp.concatenate([wind, jnp.broadcast_to(wind[-1:], (pad, *wind.shape[1:]))])
+
+    def one(chunk):
+        x_c, w_c = chunk
+        return fly_tracking(problems, nominal_u, x_c, w_c, maps, settings)
+
+    chunks = (
+        x_all.reshape(n_chunks, size, 6),
+        w_all.reshape(n_chunks, size, *wind.shape[1:]),
+    )
+    out = jax.lax.map(one, chunks)
+    return jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:])[:n], out)
+
+
+fly_chunked_jit = jax.jit(fly_chunked, static_argnames=("settings",))
+
+
+def batched_tracking_flights(
+    scenario: Scenario,
+    scp_config: ScpConfig,
+    nominal: Trajectory,
+    horizon: int,
+    margin: float,
+    wind: jax.Array,
+    maps: SubstepMaps,
+    settings: AdmmSettings,
+) -> TrackingFlights:
+    """Closed-loop `tracking_scp` (margin 0) / `tracking_scp_margin` flights of n samples
+    through their winds (n, N, S, 3) from the scenario's initial state, as
+    `jaxscp.closed_loop.fly(TrackingScp(...))` flies one. Builds the node problems (numpy,
+    once per call) and runs the jitted, chunked closed loop."""
+    N, S = scenario.n_intervals, maps.n_substeps
+    wind = jnp.asarray(wind, dtype=float)
+    if wind.ndim != 4 or wind.shape[1:] != (N, S, 3):
+        raise ValueError(f"wind: expected shape (n, {N}, {S}, 3), got {wind.shape}")
+    problems = tracking_problems(scenario, scp_config, nominal, horizon, margin, settings)
+    x0 = jnp.asarray(scenario.x_init, dtype=float)
+    return fly_chunked_jit(problems, jnp.asarray(nominal.u, dtype=float), x0, wind, maps, settings)
