@@ -1,4 +1,13 @@
-"""The `[montecarlo]` study section: every vmapped strategy through the same sampled winds."""
+"""The `[montecarlo]` study section: every vmapped strategy through the same sampled winds.
+
+The linear-feedback strategies of `rollout.POLICIES` fly all `samples` of each wind class; the
+batched-solver strategies `tracking_scp` and `tracking_scp_margin` (`montecarlo.tracking`) fly
+the first `tracking_samples` of the same batch. Their rows carry the solver columns
+`solver_flagged` (samples with a node whose solve was infeasible or unconverged) and
+`solver_flagged_nodes`; those columns are in the summary whenever a tracking strategy is, and
+empty for the strategies without a solver. No adversarial search for the tracking strategies
+(no gradient through the ADMM iterations): their adversarial columns stay NaN.
+"""
 
 from __future__ import annotations
 
@@ -16,7 +25,7 @@ import pandas as pd
 
 from jaxscp.config import ConfigError, Scenario
 from jaxscp.lqr import tracking_gains
-from jaxscp.montecarlo import adversarial, rollout, stats
+from jaxscp.montecarlo import adversarial, rollout, stats, tracking
 from jaxscp.wind import AXES, WIND_CLASSES, WindSpec, sample_wind
 
 log = logging.getLogger("jaxscp")
@@ -26,7 +35,7 @@ log = logging.getLogger("jaxscp")
 class MonteCarloConfig:
     """Samples, wind and strategies of a Monte Carlo evaluation."""
 
-    strategies: tuple[str, ...] = ("open_loop", "lqr")  # names in rollout.POLICIES
+    strategies: tuple[str, ...] = ("open_loop", "lqr")  # rollout.POLICIES, tracking strategies
     wind_classes: tuple[str, ...] = ("constant", "piecewise_interval", "bang_bang")
     samples: int = 1000  # per strategy and wind class
     w_max: float = 1.0  # m/s (drift) or m/s^2 (force), bound on ||w(t)||_2
@@ -42,9 +51,19 @@ class MonteCarloConfig:
     adversarial_starts: int = 64  # gradient-ascent starts per strategy
     adversarial_steps: int = 40  # gradient steps per start
     figure_samples: int = 40  # flights drawn per strategy
+    tracking_horizon: int = 2  # intervals per tracking subproblem (tracking_scp*)
+    tracking_margin: float = 1.0  # m, added to every radius by tracking_scp_margin
+    tracking_samples: int = 1000  # per wind class: the first of the same `samples`
 
     def __post_init__(self) -> None:
-        for name in ("samples", "n_substeps", "chunk_size", "funnel_samples"):
+        for name in (
+            "samples",
+            "n_substeps",
+            "chunk_size",
+            "funnel_samples",
+            "tracking_horizon",
+            "tracking_samples",
+        ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
         for name in ("adversarial_starts", "adversarial_steps", "figure_samples"):
@@ -52,15 +71,23 @@ class MonteCarloConfig:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not self.w_max >= 0:
             raise ConfigError(f"w_max: must be >= 0, got {self.w_max}")
+        if not 0 <= self.tracking_margin < float("inf"):
+            raise ConfigError(
+                f"tracking_margin: must be finite and >= 0, got {self.tracking_margin}"
+            )
         if not self.strategies:
             raise ConfigError("strategies: must name at least one strategy")
+        known = (*rollout.POLICIES, *tracking.TRACKING_STRATEGIES)
         for s in self.strategies:
-            if s not in rollout.POLICIES:
-                raise ConfigError(
-                    f"strategies: unknown strategy {s!r} (known: {', '.join(rollout.POLICIES)})"
-                )
+            if s not in known:
+                raise ConfigError(f"strategies: unknown strategy {s!r} (known: {', '.join(known)})")
         if len(set(self.strategies)) != len(self.strategies):
             raise ConfigError("strategies: names must be unique")
+        if self.tracking_strategies and self.tracking_samples > self.samples:
+            raise ConfigError(
+                f"tracking_samples: must be <= samples ({self.samples}), got "
+                f"{self.tracking_samples} (tracking flies the first of the same samples)"
+            )
         if not self.wind_classes:
             raise ConfigError("wind_classes: must name at least one class")
         for c in self.wind_classes:
@@ -76,6 +103,16 @@ class MonteCarloConfig:
         for name in ("extreme_fraction", "boundary_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"{name}: must lie in [0, 1]")
+
+    @property
+    def tracking_strategies(self) -> tuple[str, ...]:
+        """The batched-solver strategies among `strategies`."""
+        return tuple(s for s in self.strategies if s in tracking.TRACKING_STRATEGIES)
+
+    @property
+    def linear_strategies(self) -> tuple[str, ...]:
+        """The linear-feedback strategies (rollout.POLICIES) among `strategies`."""
+        return tuple(s for s in self.strategies if s in rollout.POLICIES)
 
     @property
     def axes(self) -> tuple[int, ...]:
@@ -101,6 +138,16 @@ def validate(cfg: MonteCarloConfig, scenario: Scenario) -> None:
         rollout.load_funnel(Path(cfg.funnel_file), scenario, "montecarlo.funnel_file")
     if cfg.dtype == "float64" and not jax.config.jax_enable_x64:
         raise ConfigError("dtype: float64 needs jax_enable_x64 (set by the CLI)")
+    if cfg.tracking_strategies and not cfg.tracking_horizon <= scenario.n_intervals:
+        raise ConfigError(
+            f"montecarlo.tracking_horizon: must be <= the scenario's {scenario.n_intervals} "
+            f"intervals, got {cfg.tracking_horizon}"
+        )
+    if cfg.tracking_strategies and not jax.config.jax_enable_x64:
+        raise ConfigError(
+            "montecarlo.strategies: the tracking strategies need jax_enable_x64 (float64, "
+            "set by the CLI)"
+        )
 
 
 def _funnel(ctx, cfg: MonteCarloConfig) -> rollout.Funnel | None:
@@ -127,7 +174,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     )
     nominal_ref = rollout.reference(scenario, ctx.nominal.x, ctx.nominal.u, dtype)
     flights = {}
-    for name in cfg.strategies:
+    for name in cfg.linear_strategies:
         policy = rollout.POLICIES[name](source, dtype)
         if name == "funnel":
             ref = rollout.reference(scenario, funnel.x_nom, funnel.u_nom, dtype, funnel)
@@ -139,28 +186,98 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     timings: dict[str, float] = {}
     rollouts = 0
     rows, sample_frames, per_class = [], [], {}
+    n_track = cfg.tracking_samples if cfg.tracking_strategies else 0
+    plans = {}
+    if n_track:
+        t0 = time.perf_counter()
+        plans = tracking.make_plans(
+            scenario,
+            ctx.study.scp,
+            ctx.nominal,
+            cfg.tracking_strategies,
+            cfg.tracking_horizon,
+            cfg.tracking_margin,
+            cfg.n_substeps,
+        )
+        timings["tracking_setup_s"] = time.perf_counter() - t0
+    tracking_paths: dict[str, np.ndarray] = {}
+    timings["sampled_s"] = timings["tracking_s"] = 0.0
 
-    t0 = time.perf_counter()
     for wind_class in cfg.wind_classes:
         class_key = jax.random.fold_in(key, WIND_CLASSES.index(wind_class))
+        captured: list[np.ndarray] = []  # the first n_track winds of this class's batch
 
-        def batch(idx, class_key=class_key, wind_class=wind_class):
+        def batch(idx, class_key=class_key, wind_class=wind_class, captured=captured):
             wind = sample_wind(class_key, jnp.asarray(idx), wind_class, spec, dtype)
+            take = int(np.sum(np.asarray(idx) < n_track))
+            if take:
+                captured.append(np.asarray(wind[:take], dtype=np.float64))
             return wind, jnp.zeros((len(idx), 6), dtype)
 
-        result = rollout.evaluate(
-            plant, flights, batch, cfg.samples, cfg.chunk_size, ctx.options.progress, wind_class
-        )
-        per_class[wind_class] = result
-        rollouts += cfg.samples * len(flights)
-        for name, m in result.items():
-            rows.append(
-                stats.summary_row(
-                    name, wind_class, scenario.wind_channel, cfg.w_max, m, name == "funnel"
-                )
+        result: dict[str, dict[str, np.ndarray]] = {}
+        t0 = time.perf_counter()
+        if flights:
+            result = rollout.evaluate(
+                plant, flights, batch, cfg.samples, cfg.chunk_size, ctx.options.progress, wind_class
             )
+            rollouts += cfg.samples * len(flights)
+        elif n_track:
+            batch(np.arange(n_track))
+        timings["sampled_s"] += time.perf_counter() - t0
+        if n_track:
+            t0 = time.perf_counter()
+            winds = np.concatenate(captured)[:n_track]
+
+            def wind_of(idx, winds=winds):
+                return jnp.asarray(winds[np.minimum(idx, len(winds) - 1)])
+
+            keep = min(cfg.figure_samples, n_track) if wind_class == cfg.wind_classes[0] else 0
+            track, paths = tracking.evaluate(
+                scenario,
+                plans,
+                wind_of,
+                n_track,
+                cfg.chunk_size,
+                keep,
+                ctx.options.progress,
+                f"tracking {wind_class}",
+            )
+            timings["tracking_s"] += time.perf_counter() - t0
+            result.update(track)
+            if keep:
+                tracking_paths = paths
+            for name, m in track.items():
+                flagged = int(np.sum(m["solver_flagged"]))
+                if flagged:
+                    log.warning(
+                        "montecarlo: %s, %s: %d of %d samples with a flagged (infeasible or "
+                        "unconverged) node, flown with the failure policy there and kept in "
+                        "the statistics",
+                        name,
+                        wind_class,
+                        flagged,
+                        n_track,
+                    )
+        result = {name: result[name] for name in cfg.strategies}
+        per_class[wind_class] = result
+        for name, m in result.items():
+            row = stats.summary_row(
+                name, wind_class, scenario.wind_channel, cfg.w_max, m, name == "funnel"
+            )
+            if plans:
+                row.update(tracking.flag_columns(m if name in plans else None))
+            rows.append(row)
             sample_frames.append(_samples_frame(name, wind_class, m))
-    timings["sampled_s"] = time.perf_counter() - t0
+    if plans:
+        samples_run = n_track * len(plans) * len(cfg.wind_classes)
+        log.info(
+            "montecarlo: tracking strategies (%s), %d closed-loop samples, %.3g samples/s "
+            "(compilation included); no adversarial search for them (no gradient through "
+            "the ADMM solver): adversarial columns NaN",
+            ", ".join(plans),
+            samples_run,
+            samples_run / max(timings["tracking_s"], 1e-9),
+        )
 
     check_spec = spec
     if funnel is not None and funnel.w_max < cfg.w_max:
@@ -239,6 +356,9 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                 row["adversarial_ratio_max"] = worst[name]["ratio"].ratio_max
 
     table = stats.summary_table(rows)
+    if plans:
+        for c in tracking.FLAG_COLUMNS:
+            table[c] = pd.array([row.get(c) for row in rows], dtype="Int64")
     table.to_csv(ctx.out_dir / "summary.csv", index=False, float_format="%.6g")
     if ctx.options.samples_csv:
         pd.concat(sample_frames).to_csv(
@@ -247,19 +367,38 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     figures = ctx.out_dir / "figures"
     figures.mkdir(exist_ok=True)
-    _figures(ctx, cfg, plant, flights, spec, key, per_class, worst, figures)
+    _figures(ctx, cfg, plant, flights, spec, key, per_class, worst, figures, tracking_paths)
     timings["figures_s"] = time.perf_counter() - t0
     ctx.shared["montecarlo_summary"] = table
-    rate = (
-        rollouts / timings["sampled_s"]
-        if "funnel_check_s" not in timings
-        else rollouts / (timings["sampled_s"] + timings["funnel_check_s"])
-    )
+    linear_s = timings["sampled_s"] + timings.get("funnel_check_s", 0.0)
+    rate = rollouts / linear_s if rollouts else 0.0
     log.info("montecarlo: %d rollouts, %.3g rollouts/s (compilation included)", rollouts, rate)
+    tracking_entry = {}
+    if plans:
+        samples_run = n_track * len(plans) * len(cfg.wind_classes)
+        tracking_entry = {
+            "tracking": {
+                "strategies": {
+                    name: {"horizon": plan.horizon, "margin": plan.margin}
+                    for name, plan in plans.items()
+                },
+                "samples_per_class": n_track,
+                "closed_loop_samples": samples_run,
+                "samples_per_s": samples_run / max(timings["tracking_s"], 1e-9),
+                "solver_flagged": {
+                    name: {
+                        wc: int(np.sum(per_class[wc][name]["solver_flagged"])) for wc in per_class
+                    }
+                    for name in plans
+                },
+                "adversarial": "skipped: no gradient through the batched ADMM solver",
+            }
+        }
     return {
         "rollouts": rollouts,
         "rollouts_per_s": rate,
         **timings,
+        **tracking_entry,
         "devices": [str(d) for d in jax.devices()],
         "adversarial": {
             name: {
@@ -279,8 +418,12 @@ def _samples_frame(strategy: str, wind_class: str, m: dict[str, np.ndarray]) -> 
     return frame
 
 
-def _figures(ctx, cfg, plant, flights, spec, key, per_class, worst, folder: Path) -> None:
-    """flights_<strategy>.png, min_clearance.png and, with a funnel, containment_ratio.png."""
+def _figures(
+    ctx, cfg, plant, flights, spec, key, per_class, worst, folder: Path, tracking_paths=None
+) -> None:
+    """flights_<strategy>.png, min_clearance.png and, with a funnel, containment_ratio.png.
+    `tracking_paths`: positions (n, N S + 1, 3) of the first flights of each tracking strategy
+    through the first wind class."""
     from jaxscp import plotting
 
     plt = plotting.plt
@@ -290,19 +433,18 @@ def _figures(ctx, cfg, plant, flights, spec, key, per_class, worst, folder: Path
     if n:
         idx = jnp.arange(n)
         class_key = jax.random.fold_in(key, WIND_CLASSES.index(wind_class))
-        dtype = flights[cfg.strategies[0]][0].x_nom.dtype
+        dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
         wind = sample_wind(class_key, idx, wind_class, spec, dtype)
+        for name, paths in (tracking_paths or {}).items():
+            hits = per_class[wind_class][name]["collided"][: len(paths)]
+            nom = np.asarray(ctx.nominal.x)
+            _flights_figure(plt, plotting, scenario, cfg, name, paths, hits, nom, None, folder)
         for name, (ref, policy, with_ratio) in flights.items():
             m, rec = rollout.fly_batch(
                 plant, ref, policy, wind, jnp.zeros((n, 6), dtype), with_ratio, record=True
             )
             paths = _paths(ref, rec["states"])
-            fig, ax = plt.subplots(figsize=(9, 4.5))
-            plotting.draw_obstacles(ax, scenario, "xy")
-            for p, hit in zip(paths, np.asarray(m.collided)):
-                ax.plot(p[:, 0], p[:, 1], lw=0.7, color="tab:red" if hit else "tab:blue", alpha=0.6)
-            nom = np.asarray(ref.x_nom)
-            ax.plot(nom[:, 0], nom[:, 1], "k--", lw=1.0, label="nominal nodes")
+            pw = None
             if name in worst:
                 w = worst[name]["penetration"]
                 _, rec_w = rollout.fly_batch(
@@ -315,16 +457,9 @@ def _figures(ctx, cfg, plant, flights, spec, key, per_class, worst, folder: Path
                     record=True,
                 )
                 pw = _paths(ref, rec_w["states"])[0]
-                ax.plot(pw[:, 0], pw[:, 1], color="k", lw=1.6, label="adversarial worst")
-            ax.set_xlim(-11, 11)
-            ax.legend(loc="upper left", fontsize=8)
-            ax.set_title(
-                f"{name}: {n} flights, wind {wind_class}, |w| <= {cfg.w_max} "
-                f"({scenario.wind_channel}), red = collided"
-            )
-            fig.tight_layout()
-            fig.savefig(folder / f"flights_{name}.png", dpi=120)
-            plt.close(fig)
+            nom = np.asarray(ref.x_nom)
+            hits = np.asarray(m.collided)
+            _flights_figure(plt, plotting, scenario, cfg, name, paths, hits, nom, pw, folder)
 
     cols = min(4, len(cfg.wind_classes))
     rows = -(-len(cfg.wind_classes) // cols)
@@ -377,6 +512,26 @@ def _figures(ctx, cfg, plant, flights, spec, key, per_class, worst, folder: Path
         fig.tight_layout()
         fig.savefig(folder / "containment_ratio.png", dpi=120)
         plt.close(fig)
+
+
+def _flights_figure(plt, plotting, scenario, cfg, name, paths, hits, nom, worst, folder) -> None:
+    """flights_<name>.png: the flights over the obstacles, red where collided."""
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    plotting.draw_obstacles(ax, scenario, "xy")
+    for p, hit in zip(paths, hits):
+        ax.plot(p[:, 0], p[:, 1], lw=0.7, color="tab:red" if hit else "tab:blue", alpha=0.6)
+    ax.plot(nom[:, 0], nom[:, 1], "k--", lw=1.0, label="nominal nodes")
+    if worst is not None:
+        ax.plot(worst[:, 0], worst[:, 1], color="k", lw=1.6, label="adversarial worst")
+    ax.set_xlim(-11, 11)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(
+        f"{name}: {len(paths)} flights, wind {cfg.wind_classes[0]}, |w| <= {cfg.w_max} "
+        f"({scenario.wind_channel}), red = collided"
+    )
+    fig.tight_layout()
+    fig.savefig(folder / f"flights_{name}.png", dpi=120)
+    plt.close(fig)
 
 
 def _paths(ref, states) -> np.ndarray:

@@ -1,0 +1,191 @@
+"""`tracking_scp` and `tracking_scp_margin` as Monte Carlo strategies: the batched ADMM closed
+loop of `jaxscp.batched.tracking` flown through the sampled winds, measured by the metrics module.
+
+Unlike the linear-feedback policies of `rollout.POLICIES` these solve a convex subproblem per
+node and sample (about 100-200 closed-loop samples per second on 2 CPU cores), so they fly only
+the first `tracking_samples` samples of each wind class's batch, the very winds every other
+strategy meets there. Per-sample metrics are `jaxscp.metrics.flight_metrics` (vmapped) of the
+flown node states, ramps and sub-step path, plus the solver's flags:
+
+    solver_flagged  bool, some node's solve was infeasible or did not reach tolerance
+    flagged_nodes   number of such nodes
+    failed_node     the first such node, -1 if none
+
+A flagged node's solution is never applied: the sample flies the failure policy of
+`TrackingScp` there (u_prev -> the nominal's next force) and goes on. Flagged samples stay in
+every statistic (nothing is excluded) and are counted in the summary's `solver_flagged` column.
+The closed loop always runs in float64 (the batched solver's tolerances need it), whatever the
+study's `dtype`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxscp.batched.qp import AdmmSettings, QpData
+from jaxscp.batched.tracking import TrackingFlights, fly_chunked_jit, tracking_problems
+from jaxscp.config import Scenario, ScpConfig
+from jaxscp.metrics import flight_metrics
+from jaxscp.simulate import SubstepMaps, substep_maps
+from jaxscp.trajectory import Trajectory
+
+# Monte Carlo name -> whether the [montecarlo] table's tracking_margin inflates the radii.
+TRACKING_STRATEGIES = {"tracking_scp": False, "tracking_scp_margin": True}
+DEFAULT_SETTINGS = AdmmSettings()
+FLAG_COLUMNS = ("solver_flagged", "solver_flagged_nodes")  # added to the summary
+
+
+def expand_wind(wind: jax.Array, n_substeps: int) -> jax.Array:
+    """Winds held over P equal parts of each interval (n, N, P, 3) as the closed loop's
+    per-sub-step array (n, N, S, 3); P must divide S (P = 1 or S from `jaxscp.wind`)."""
+    P = wind.shape[2]
+    if n_substeps % P:
+        raise ValueError(f"wind pieces per interval ({P}) must divide n_substeps ({n_substeps})")
+    return jnp.repeat(jnp.asarray(wind, dtype=jnp.float64), n_substeps // P, axis=2)
+
+
+@partial(jax.jit, static_argnames=("dt",))
+def _metrics(flights: TrackingFlights, centers, radii, x_final, dt: float):
+    m = jax.vmap(flight_metrics, in_axes=(0, 0, 0, 0, None, None, None, None))(
+        flights.x,
+        flights.u_start,
+        flights.u_end,
+        flights.path[..., :3],
+        centers,
+        radii,
+        x_final,
+        dt,
+    )
+    flagged = ~(flights.converged & flights.feasible)  # (n, N)
+    return m, jnp.sum(flagged, axis=1)
+
+
+def sample_metrics(scenario: Scenario, flights: TrackingFlights) -> dict[str, np.ndarray]:
+    """Per-sample metrics (n,) of batched tracking flights, with the keys of
+    `rollout.SampleMetrics` (containment ratios 0: no funnel) plus the solver's flags."""
+    m, flagged_nodes = _metrics(
+        flights,
+        jnp.asarray(scenario.centers, dtype=jnp.float64),
+        jnp.asarray(scenario.radii, dtype=jnp.float64),
+        jnp.asarray(scenario.x_final, dtype=jnp.float64),
+        float(scenario.dt),
+    )
+    out = {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
+    n = len(out["fuel"])
+    out["saturated"] = np.asarray(flights.saturated)
+    out["ratio_max"] = np.zeros(n)
+    out["ratio_peak_node"] = np.zeros(n, np.int32)
+    out["ratio_max_after_start"] = np.zeros(n)
+    failed = np.asarray(flights.failed_node)
+    out["solver_flagged"] = failed >= 0
+    out["flagged_nodes"] = np.asarray(flagged_nodes)
+    out["failed_node"] = failed
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackingPlan:
+    """One tracking strategy, its node problems built once and flown batch by batch."""
+
+    name: str
+    horizon: int
+    margin: float  # m
+    problems: QpData
+    nominal_u: jax.Array  # (N + 1, 3)
+    x0: jax.Array  # (6,)
+    maps: SubstepMaps
+    settings: AdmmSettings
+
+    def fly(self, wind: jax.Array) -> TrackingFlights:
+        """Closed-loop flights through winds (n, N, P, 3), P expanded to the sub-steps."""
+        wind = expand_wind(wind, self.maps.n_substeps)
+        return fly_chunked_jit(
+            self.problems, self.nominal_u, self.x0, wind, self.maps, self.settings
+        )
+
+
+def make_plans(
+    scenario: Scenario,
+    scp: ScpConfig,
+    nominal: Trajectory,
+    names: tuple[str, ...],
+    horizon: int,
+    margin: float,
+    n_substeps: int,
+    settings: AdmmSettings = DEFAULT_SETTINGS,
+) -> dict[str, TrackingPlan]:
+    """The plans of the tracking strategies `names` (`tracking_scp` flies margin 0)."""
+    maps = substep_maps(scenario, n_substeps)
+    plans = {}
+    for name in names:
+        r = margin if TRACKING_STRATEGIES[name] else 0.0
+        plans[name] = TrackingPlan(
+            name=name,
+            horizon=horizon,
+            margin=r,
+            problems=tracking_problems(scenario, scp, nominal, horizon, r, settings),
+            nominal_u=jnp.asarray(nominal.u, dtype=jnp.float64),
+            x0=jnp.asarray(scenario.x_init, dtype=jnp.float64),
+            maps=maps,
+            settings=settings,
+        )
+    return plans
+
+
+def evaluate(
+    scenario: Scenario,
+    plans: Mapping[str, TrackingPlan],
+    wind_of: Callable[[np.ndarray], jax.Array],
+    n: int,
+    chunk_size: int,
+    keep_paths: int = 0,
+    progress: bool = False,
+    label: str = "",
+) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, np.ndarray]]:
+    """Fly every plan through the same n samples, `wind_of(indices)` giving their winds
+    (c, N, P, 3), in equal chunks of at most `chunk_size` (the last padded, so one shape is
+    compiled). Returns per strategy the per-sample metrics (n,) and the positions along the
+    first `keep_paths` flights (keep, N S + 1, 3), for figures."""
+    from tqdm import tqdm
+
+    from jaxscp.montecarlo.rollout import chunks
+
+    parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in plans}
+    paths: dict[str, list[np.ndarray]] = {name: [] for name in plans}
+    total = n * len(plans)
+    with tqdm(total=total, disable=not progress, desc=label, unit="sample", leave=False) as bar:
+        for idx in chunks(n, chunk_size):
+            wind = wind_of(idx)
+            kept = max(0, min(keep_paths, n) - int(idx[0]))
+            for name, plan in plans.items():
+                flights = plan.fly(wind)
+                parts[name].append(sample_metrics(scenario, flights))
+                if kept:
+                    paths[name].append(np.asarray(flights.path[:kept, :, :3]))
+                bar.update(min(len(idx), n - int(idx[0])))
+    metrics = {
+        name: {k: np.concatenate([p[k] for p in ps])[:n] for k in ps[0]}
+        for name, ps in parts.items()
+    }
+    kept_paths = {
+        name: np.concatenate(ps)[:keep_paths] if ps else np.zeros((0, 0, 3))
+        for name, ps in paths.items()
+    }
+    return metrics, kept_paths
+
+
+def flag_columns(m: Mapping[str, np.ndarray] | None) -> dict[str, object]:
+    """The summary's solver columns: samples with a flagged node and the flagged nodes in all;
+    missing (NA) for strategies without a solver (`m` None)."""
+    if m is None or "solver_flagged" not in m:
+        return {c: None for c in FLAG_COLUMNS}
+    return {
+        "solver_flagged": int(np.sum(m["solver_flagged"])),
+        "solver_flagged_nodes": int(np.sum(m["flagged_nodes"])),
+    }

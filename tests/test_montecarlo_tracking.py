@@ -1,0 +1,214 @@
+"""tracking_scp and tracking_scp_margin in the Monte Carlo section: the batched closed loop's
+rows against `closed_loop.fly(TrackingScp(...))` (cvxpy + Clarabel), the solver-flag columns,
+and the settings' errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from jaxscp.closed_loop import fly
+from jaxscp.config import ConfigError, from_mapping
+from jaxscp.montecarlo import section, tracking
+from jaxscp.montecarlo.stats import SUMMARY_COLUMNS
+from jaxscp.scp import ScpEngine
+from jaxscp.simulate import substep_maps
+from jaxscp.strategies.replanning import TrackingScp
+from jaxscp.wind import WIND_CLASSES, sample_wind
+
+S = 10
+N_TRACK = 3  # tracking samples per class: one compiled shape for every test here
+METRICS = (
+    "fuel",
+    "fuel_integral",
+    "node_violation",
+    "min_clearance_node",
+    "min_clearance_path",
+    "terminal_error",
+    "max_thrust",
+)
+
+
+def mc_config(**kw):
+    base = dict(
+        strategies=["lqr", "tracking_scp", "tracking_scp_margin"],
+        wind_classes=["constant", "bang_bang"],
+        samples=16,
+        tracking_samples=N_TRACK,
+        tracking_horizon=2,
+        tracking_margin=1.0,
+        w_max=1.0,
+        wind_axes="y",
+        n_substeps=S,
+        chunk_size=16,
+        adversarial_starts=0,
+        figure_samples=0,
+    )
+    base.update(kw)
+    return from_mapping(section.MonteCarloConfig, base, "montecarlo")
+
+
+def run_section(paper, nominal, out, cfg):
+    from jaxscp.study import RunOptions, StudyContext
+
+    out.mkdir(parents=True, exist_ok=True)
+    section.validate(cfg, paper.scenario)
+    ctx = StudyContext(
+        study=paper,
+        nominal=nominal,
+        nominal_result=None,
+        engine=None,
+        out_dir=out,
+        options=RunOptions(progress=False, samples_csv=True),
+    )
+    entry = section.run(ctx, cfg)
+    return entry, pd.read_csv(out / "summary.csv"), pd.read_csv(out / "samples.csv")
+
+
+@pytest.fixture(scope="module")
+def engine(paper):
+    return ScpEngine(paper.scenario, paper.scp)
+
+
+def cvxpy_flight(engine, nominal, wind, horizon, margin):
+    """The reference closed loop: TrackingScp (one cvxpy solve per node) through wind (N, S, 3)."""
+    strategy = TrackingScp(engine=engine, nominal=nominal, horizon=horizon, margin=margin)
+    return fly(strategy, engine.scenario, wind, substep_maps(engine.scenario, S))
+
+
+def winds(cfg, scenario, wind_class, n):
+    """The winds (n, N, S, 3) the section's samples 0..n-1 of `wind_class` meet."""
+    key = jax.random.fold_in(jax.random.key(cfg.seed), WIND_CLASSES.index(wind_class))
+    w = sample_wind(key, jnp.arange(n), wind_class, cfg.wind_spec(scenario))
+    return np.asarray(tracking.expand_wind(w, S))
+
+
+def row(frame, strategy, wind_class):
+    (i,) = np.flatnonzero((frame["strategy"] == strategy) & (frame["wind_class"] == wind_class))
+    return frame.iloc[i]
+
+
+def test_zero_wind_reproduces_cvxpy_closed_loop(paper, nominal, engine, tmp_path):
+    cfg = mc_config(w_max=0.0, wind_classes=["constant"])
+    _, summary, samples = run_section(paper, nominal, tmp_path, cfg)
+    calm = np.zeros((paper.scenario.n_intervals, S, 3))
+    for name, margin in (("tracking_scp", 0.0), ("tracking_scp_margin", 1.0)):
+        ref = cvxpy_flight(engine, nominal, calm, 2, margin).metrics(paper.scenario).to_dict()
+        r = row(summary, name, "constant")  # summary.csv: 6 significant digits
+        assert r["n"] == N_TRACK and r["collisions"] == 0 and r["solver_flagged"] == 0
+        assert r["fuel_mean"] == pytest.approx(ref["fuel"], rel=1e-5)
+        got = samples[samples["strategy"] == name]  # samples.csv: 9 significant digits
+        assert len(got) == N_TRACK and not got["collided"].any()
+        for k in ("fuel", "fuel_integral", "max_thrust"):
+            np.testing.assert_allclose(got[k], ref[k], rtol=1e-6, err_msg=k)
+        for k in ("terminal_error", "min_clearance_path", "min_clearance_node"):
+            np.testing.assert_allclose(got[k], ref[k], rtol=0, atol=1e-6, err_msg=k)
+        assert ref["min_clearance_path"] > 0
+
+
+def test_metrics_equal_cvxpy_closed_loop_on_the_same_winds(paper, nominal, engine, tmp_path):
+    cfg = mc_config()
+    entry, summary, samples = run_section(paper, nominal, tmp_path, cfg)
+    assert tuple(summary.columns) == (*SUMMARY_COLUMNS, *tracking.FLAG_COLUMNS)
+    assert list(summary["strategy"]) == ["lqr", "tracking_scp", "tracking_scp_margin"] * 2
+    lqr = row(summary, "lqr", "constant")
+    assert lqr["n"] == 16 and np.isnan(lqr["solver_flagged"])  # no solver: empty
+    for wind_class in cfg.wind_classes:  # constant: P = 1, expanded; bang_bang: P = S
+        w = winds(cfg, paper.scenario, wind_class, N_TRACK)
+        for name, margin in (("tracking_scp", 0.0), ("tracking_scp_margin", 1.0)):
+            r = row(summary, name, wind_class)
+            assert r["n"] == N_TRACK
+            assert np.isnan(r["adversarial_min_clearance"])  # skipped for tracking
+            got = samples[(samples["strategy"] == name) & (samples["wind_class"] == wind_class)]
+            assert len(got) == N_TRACK
+            for i in range(N_TRACK):
+                flight = cvxpy_flight(engine, nominal, w[i], 2, margin)
+                ref = flight.metrics(paper.scenario).to_dict()
+                g = got.iloc[i]
+                for k in METRICS:
+                    assert g[k] == pytest.approx(ref[k], rel=1e-6, abs=1e-6), (name, i, k)
+                assert bool(g["collided"]) == ref["collided"]
+                assert bool(g["saturated"]) == flight.saturated
+                bad = [k for k, s in enumerate(flight.statuses) if s != "ok"]
+                assert int(g["failed_node"]) == (bad[0] if bad else -1)
+                assert int(g["flagged_nodes"]) == len(bad)
+            assert r["solver_flagged"] == int(np.sum(got["solver_flagged"]))
+            assert r["collisions"] == int(np.sum(got["collided"]))
+            assert r["fuel_mean"] == pytest.approx(np.mean(got["fuel"]), rel=1e-5)  # %.6g
+    assert entry["tracking"]["samples_per_class"] == N_TRACK
+    assert entry["rollouts"] == 16 * 2  # the linear strategy only
+
+
+def test_flagged_samples_are_counted_not_dropped(paper, nominal, engine, tmp_path):
+    # A 30 m/s drift pushes the vehicle out of the |y| <= 10 m state box: the observed state
+    # is outside the subproblem's box, so the solve is infeasible and flagged.
+    cfg = mc_config(
+        strategies=["tracking_scp_margin"],
+        wind_classes=["constant"],
+        samples=N_TRACK,
+        w_max=30.0,
+        extreme_fraction=1.0,
+        figure_samples=2,
+    )
+    entry, summary, samples = run_section(paper, nominal, tmp_path, cfg)
+    r = row(summary, "tracking_scp_margin", "constant")
+    flagged = samples["failed_node"] >= 0
+    assert r["n"] == N_TRACK == len(samples)  # nothing excluded
+    assert r["solver_flagged"] == int(flagged.sum()) > 0
+    assert r["solver_flagged_nodes"] == int(samples["flagged_nodes"].sum())
+    assert entry["tracking"]["solver_flagged"]["tracking_scp_margin"]["constant"] > 0
+    # the batched loop's flags agree with cvxpy's failures on a flagged sample
+    i = int(np.flatnonzero(flagged)[0])
+    flight = cvxpy_flight(engine, nominal, winds(cfg, paper.scenario, "constant", N_TRACK)[i], 2, 1)
+    bad = [k for k, s in enumerate(flight.statuses) if s != "ok"]
+    assert bad and bad[0] == samples["failed_node"].iloc[i]
+    for f in ("flights_tracking_scp_margin.png", "min_clearance.png"):
+        assert (tmp_path / "figures" / f).stat().st_size > 1000
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="jaxscp.batched at horizon 1 flies fuel 276.77 in calm air where cvxpy's TrackingScp "
+    "flies 199.0154 (the nominal's 199.0154): a batched-solver bug outside this section",
+)
+def test_horizon_one_zero_wind_flies_the_nominal(paper, nominal, tmp_path):
+    """With horizon 1 the subproblem's optimum is the nominal's next node: the calm flight's
+    fuel is the nominal's."""
+    cfg = mc_config(w_max=0.0, wind_classes=["constant"], tracking_horizon=1)
+    _, summary, samples = run_section(paper, nominal, tmp_path, cfg)
+    fuel = float(np.sum(np.linalg.norm(np.asarray(nominal.u)[:-1], axis=1)))
+    for name in ("tracking_scp", "tracking_scp_margin"):
+        r = row(summary, name, "constant")
+        assert r["collisions"] == 0 and r["solver_flagged"] == 0
+        got = samples[samples["strategy"] == name]
+        np.testing.assert_allclose(got["fuel"], fuel, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "change,message",
+    [
+        (dict(tracking_horizon=0), "montecarlo.tracking_horizon: must be >= 1"),
+        (dict(tracking_samples=0), "montecarlo.tracking_samples: must be >= 1"),
+        (dict(tracking_samples=-3), "montecarlo.tracking_samples: must be >= 1"),
+        (dict(tracking_margin=-1.0), "montecarlo.tracking_margin: must be finite and >= 0"),
+        (dict(tracking_margin=float("nan")), "montecarlo.tracking_margin"),
+        (dict(tracking_samples=17), r"montecarlo.tracking_samples: must be <= samples \(16\)"),
+        (dict(tracking_horizn=2), "montecarlo.tracking_horizn: unknown key"),
+        (dict(strategies=["tracking_mpc"]), "unknown strategy 'tracking_mpc'"),
+    ],
+)
+def test_bad_settings(change, message):
+    with pytest.raises(ConfigError, match=message) as err:
+        mc_config(**change)
+    assert "\n" not in str(err.value)
+
+
+def test_bad_settings_against_the_scenario(paper):
+    cfg = mc_config(tracking_horizon=21)
+    with pytest.raises(ConfigError, match="montecarlo.tracking_horizon: must be <= the") as err:
+        section.validate(cfg, paper.scenario)
+    assert "\n" not in str(err.value)
+    # without a tracking strategy, tracking_samples is not held against samples
+    mc_config(strategies=["lqr"], tracking_samples=5000)
