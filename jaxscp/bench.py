@@ -73,16 +73,23 @@ def _python_loop(scenario, maps, x_nom, u_nom, K, wind) -> np.ndarray:
 def _jax_rate(
     plant, ref, policy, wind: jax.Array, chunk: int, repeats: int
 ) -> tuple[float, jax.Array]:
-    """Best rollouts/s over `repeats` passes through `wind` in chunks (compiled beforehand)."""
+    """Best rollouts/s over `repeats` passes through `wind` in chunks (compiled beforehand),
+    each chunk's sample axis sharded across the visible devices."""
     n = wind.shape[0]
-    eta = jnp.zeros((chunk, 6))
-    rollout.fly_batch(plant, ref, policy, wind[:chunk], eta).fuel.block_until_ready()
+    devices = jax.devices()
+    if chunk % len(devices):
+        devices = devices[:1]
+    mesh = jax.sharding.Mesh(np.array(devices), ("samples",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("samples"))
+    eta = jax.device_put(jnp.zeros((chunk, 6)), sharding)
+    winds = [jax.device_put(wind[s : s + chunk], sharding) for s in range(0, n, chunk)]
+    rollout.fly_batch(plant, ref, policy, winds[0], eta).fuel.block_until_ready()
     best, clear = 0.0, None
     for _ in range(repeats):
         t0 = time.perf_counter()
         parts = []
-        for s in range(0, n, chunk):
-            m = rollout.fly_batch(plant, ref, policy, wind[s : s + chunk], eta)
+        for w in winds:
+            m = rollout.fly_batch(plant, ref, policy, w, eta)
             parts.append(m.min_clearance_path)
         clear = jnp.concatenate(parts)
         clear.block_until_ready()
@@ -127,7 +134,8 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     wind_sub = sample_wind(key, jnp.arange(small), "piecewise_substep", spec)
 
     rate_small, clear = _jax_rate(plant, ref, policy, wind_large[:small], small, 3)
-    rate_large, _ = _jax_rate(plant, ref, policy, wind_large, chunk, 2)
+    # 1e6 samples: chunks of `chunk` samples per device
+    rate_large, _ = _jax_rate(plant, ref, policy, wind_large, chunk * len(jax.devices()), 2)
     rate_sub, clear_sub = _jax_rate(plant, ref, policy, wind_sub, small, 3)
     tag_small, tag_large = ("1e3", "4e3") if quick else ("1e4", "1e6")
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -25,9 +26,19 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_host_device_per_core() -> None:
+    """Expose one XLA host device per CPU core (unless the user chose), so the Monte Carlo
+    evaluator can shard its sample axis across the cores; accelerators are unaffected."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags and "jax" not in sys.modules:
+        count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    _one_host_device_per_core()
     import jax
 
     jax.config.update("jax_enable_x64", True)

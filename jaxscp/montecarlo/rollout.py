@@ -534,8 +534,8 @@ def evaluate(
     label: str = "",
 ) -> dict[str, dict[str, np.ndarray]]:
     """Fly every strategy (name -> (reference, policy, with_ratio)) through the same n samples,
-    chunk by chunk. `batch(indices)` gives (wind (c, N, P, 3), eta0 (c, 6)); returns per
-    strategy the per-sample metrics (n,)."""
+    chunk by chunk (`chunk_size` samples per device). `batch(indices)` gives
+    (wind (c, N, P, 3), eta0 (c, 6)); returns per strategy the per-sample metrics (n,)."""
     from tqdm import tqdm
 
     parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in flights}
@@ -545,7 +545,7 @@ def evaluate(
         mesh = jax.sharding.Mesh(np.array(devices), ("samples",))
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("samples"))
     with tqdm(total=n, disable=not progress, desc=label, unit="sample", leave=False) as bar:
-        for idx in chunks(n, chunk_size, len(devices)):
+        for idx in chunks(n, chunk_size * len(devices), len(devices)):
             wind, eta0 = batch(idx)
             if sharding is not None:
                 wind, eta0 = jax.device_put((wind, eta0), sharding)
