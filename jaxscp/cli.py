@@ -18,7 +18,6 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("study", type=Path)
     run.add_argument("--results", type=Path, default=RESULTS, help="results root folder")
     run.add_argument("--samples-csv", action="store_true", help="also write per-sample rows")
-    run.add_argument("--scheduler", help="dask scheduler address, e.g. tcp://HOST:PORT")
     run.add_argument("--no-progress", action="store_true", help="hide progress bars")
     bench = sub.add_parser("bench", help="measure throughput into results/bench/bench.csv")
     bench.add_argument("--results", type=Path, default=RESULTS)
@@ -51,7 +50,6 @@ def main(argv: list[str] | None = None) -> int:
             study = load_study(args.study)
             options = RunOptions(
                 samples_csv=args.samples_csv,
-                scheduler=args.scheduler,
                 progress=not args.no_progress,
             )
             folder = run_study(study, args.results, options)

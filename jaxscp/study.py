@@ -68,7 +68,6 @@ class RunOptions:
     """Command-line choices that do not change the study's results."""
 
     samples_csv: bool = False  # also write per-sample rows
-    scheduler: str | None = None  # dask scheduler address for executor-run samples
     progress: bool = True  # show progress bars on stderr
 
 
