@@ -167,6 +167,16 @@ def run_bench(results_root: Path, quick: bool) -> Path:
         table.append((f"{base}_rollouts_per_s", base_value, "rollouts/s", "", np.nan, np.nan))
     for name, value in rows:
         table.append((name, value, "samples/s", "", np.nan, np.nan))
+    if not quick:  # batched tracking-style SCP against cvxpy one problem at a time
+        from jaxscp.batched.bench import tracking_bench_rows
+
+        for r in tracking_bench_rows(scenario, study.scp, nominal, 2000):
+            table.append(
+                (r["name"], r["value"], r["unit"], r["baseline"], r["baseline_value"], r["ratio"])
+            )
+            table.append(
+                ("tracking_scp_margin_ok_share", r["ok_share"], "fraction", "", np.nan, np.nan)
+            )
     table.append(("max_abs_diff_numpy_min_clearance", agree_np, "m", "", np.nan, np.nan))
     table.append(("max_abs_diff_python_min_clearance", agree_py, "m", "", np.nan, np.nan))
     table.append(("max_abs_diff_numpy_min_clearance_substep", agree_sub, "m", "", np.nan, np.nan))
