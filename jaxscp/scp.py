@@ -203,15 +203,16 @@ class ConvexSubproblem:
         if not self.problem.is_dcp(dpp=True):
             raise AssertionError("SCP subproblem is not DPP")
 
-    def reference_points(self, ref: Trajectory, z_offset: np.ndarray) -> np.ndarray:
-        """Positions (n_points, 3) of the reference at the nodes and intermediate points."""
+    def reference_points(self, ref: Trajectory, offsets: np.ndarray) -> np.ndarray:
+        """Positions (n_points, 3) of the reference at the nodes and intermediate points, given
+        the intermediate points' constant offsets (P, N, 3) from `point_offsets`."""
         x, u = np.asarray(ref.x), np.asarray(ref.u)
         m = self.intra
         inner = (
             np.einsum("jab,kb->jka", m.A[:, :3], x[:-1])
             + np.einsum("jab,kb->jka", m.B_minus[:, :3], u[:-1])
             + np.einsum("jab,kb->jka", m.B_plus[:, :3], u[1:])
-            + self.point_offsets(z_offset)
+            + offsets
         )
         return np.vstack([x[:, :3], inner.reshape(-1, 3)])
 
@@ -226,10 +227,10 @@ class ConvexSubproblem:
         if not self.obs_a:
             return
         scen, cfg = self.scenario, self.config
-        z_offset = self._z_offset(segment)
-        p_ref = self.reference_points(ref, z_offset)
+        inner_offsets = self.point_offsets(self._z_offset(segment))
+        p_ref = self.reference_points(ref, inner_offsets)
         offsets = np.concatenate(
-            [np.zeros((self.n_intervals + 1, 3)), self.point_offsets(z_offset).reshape(-1, 3)]
+            [np.zeros((self.n_intervals + 1, 3)), inner_offsets.reshape(-1, 3)]
         )
         tangent = np.asarray(segment.x_final[:3]) - np.asarray(segment.x_init[:3])
         for j, sphere in enumerate(scen.obstacles):

@@ -176,15 +176,11 @@ def run_study(study: Study, results_root: Path, options: RunOptions | None = Non
     try:
         t_start = time.perf_counter()
         engine = ScpEngine(study.scenario, study.scp)
+        segment = nominal_segment(study.scenario)
         t0 = time.perf_counter()
-        engine.subproblem(
-            study.scenario.n_intervals,
-            0,
-            study.scenario.u_init is not None,
-            study.scenario.u_final is not None,
-        )
+        engine.subproblem_for(segment)
         build_s = time.perf_counter() - t0
-        result = engine.solve(nominal_segment(study.scenario))
+        result = engine.solve(segment)
         if not result.converged:
             raise StudyFailed(f"nominal SCP: {result.message}")
         nominal = result.trajectory
