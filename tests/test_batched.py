@@ -9,7 +9,7 @@ import pytest
 
 from jaxscp.batched import qp
 from jaxscp.batched.bench import cvxpy_tracking, planar_winds, tracking_bench_rows
-from jaxscp.batched.tracking import batched_tracking_flights, fly_chunked_jit, tracking_problems
+from jaxscp.batched.tracking import batched_tracking_flights, fly_sharded, tracking_problems
 from jaxscp.dynamics import foh_map
 from jaxscp.scp import ScpEngine, Segment
 from jaxscp.simulate import substep_maps
@@ -68,7 +68,7 @@ def fly(setup, horizon, wind, settings=SETTINGS, x0=None):
     scenario, config, nominal, maps, _ = setup
     problems = tracking_problems(scenario, config, nominal, horizon, MARGIN, settings)
     x0 = jnp.asarray(nominal.x[0] if x0 is None else x0)
-    return problems, fly_chunked_jit(
+    return problems, fly_sharded(
         problems, jnp.asarray(nominal.u), x0, jnp.asarray(wind), maps, settings
     )
 

@@ -47,6 +47,17 @@ def planar_winds(
     return np.repeat(w[:, :, None, :], n_substeps, axis=2)
 
 
+def paper_winds(
+    scenario: Scenario, n_samples: int, n_substeps: int, w_max: float, seed: int
+) -> np.ndarray:
+    """Winds (n, N, S, 3) along y, piecewise constant per interval, uniform in [-w_max, w_max]
+    (the paper's wind, as studies/montecarlo.toml samples it)."""
+    rng = np.random.default_rng(seed)
+    w = np.zeros((n_samples, scenario.n_intervals, 3))
+    w[..., 1] = rng.uniform(-w_max, w_max, size=w.shape[:2])
+    return np.repeat(w[:, :, None, :], n_substeps, axis=2)
+
+
 def tracking_bench_rows(
     scenario: Scenario,
     scp: ScpConfig,
@@ -65,7 +76,7 @@ def tracking_bench_rows(
     compilation excluded) and of cvxpy one problem at a time (`n_cvxpy` samples), on the same
     winds; also the share of samples whose every node's solve was applied."""
     maps = substep_maps(scenario, n_substeps)
-    wind = planar_winds(scenario, n_samples, n_substeps, w_max, seed)
+    wind = paper_winds(scenario, n_samples, n_substeps, w_max, seed)
     args = (scenario, scp, nominal, horizon, margin, wind, maps, settings)
     jax.block_until_ready(batched_tracking_flights(*args))  # compile
     t0 = time.perf_counter()

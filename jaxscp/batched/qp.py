@@ -59,12 +59,12 @@ class AdmmSettings:
     """Penalties, iteration budget, polish and tolerances of the batched solver."""
 
     rho_dyn: float = 1.0e3  # dynamics rows (exact l1 penalty: near-equalities)
-    rho_fuel: float = 10.0
-    rho_trust: float = 10.0
+    rho_fuel: float = 1.0
+    rho_trust: float = 1.0
     rho_box: float = 1.0
     rho_obs: float = 1.0e2
     alpha: float = 1.6  # over-relaxation
-    iterations: int = 300  # ADMM iterations per solve (fixed budget)
+    iterations: int = 15  # ADMM iterations per solve: the warm start makes few enough
     polish_steps: int = 6  # active-set Newton steps after ADMM (each chain: see `solve`)
     retry_rounds: int = 4  # if still above tolerance: this many rounds of more ADMM + polish
     retry_iterations: int = 100  # ADMM iterations of each retry round
@@ -75,7 +75,7 @@ class AdmmSettings:
     box_reach: float = 8.0  # a state's box row is solved when the reference is this close to
     # its bound (controls' always: the last one is cheap to move)
     obstacle_reach: float = 5.0  # m, an obstacle row is solved when the reference is this close
-    chunk: int = 250  # samples per vmapped chunk (cache-sized)
+    chunk: int = 100  # samples per vmapped chunk (cache-sized)
 
 
 @jax.tree_util.register_dataclass
@@ -435,7 +435,11 @@ def stack_layouts(
 def project_l1_ball(v: jax.Array, radius: float) -> jax.Array:
     """Euclidean projection of each row of v (..., d) onto {||.||_1 <= radius}."""
     a = jnp.abs(v)
-    s = -jnp.sort(-a, axis=-1)
+    if v.shape[-1] == 3:  # a sorting network: XLA's sort is a slow loop on CPU
+        hi, lo = jnp.max(a, axis=-1), jnp.min(a, axis=-1)
+        s = jnp.stack([hi, jnp.sum(a, axis=-1) - hi - lo, lo], axis=-1)
+    else:
+        s = -jnp.sort(-a, axis=-1)
     cs = jnp.cumsum(s, axis=-1)
     j = jnp.arange(1, v.shape[-1] + 1)
     count = jnp.sum(s - (cs - radius) / j > 0, axis=-1, keepdims=True)
@@ -651,19 +655,28 @@ def _polish(
     Newton steps, one with the active set ADMM's pair identifies, one with every dynamics row
     held at zero first. Every point of either chain is scored; `best` (x, y, score) is kept
     unless a point reduces the combined residual, so a wrong active-set guess never replaces
-    a better iterate (a chain goes on from its own point: later steps correct the guess)."""
+    a better iterate (a chain goes on from its own point: later steps correct the guess).
+    The steps stop one step after the best pair is within tolerance (that step takes Newton
+    to full precision; under vmap, once every sample's is)."""
     P = settings.polish_steps
 
-    def step(j, carry):
-        xp, yp, best = carry
+    def step(carry):
+        j, xp, yp, best, _ = carry
+        settled = best[2] <= 1.0
         restart = (j % P) == 0
         xp, yp = jnp.where(restart, x, xp), jnp.where(restart, y, yp)
         xp, yp = _polish_step(data, xp, c, yp, settings, dyn_equal=j == P)
-        return xp, yp, _keep_better(best, xp, yp, _score(data, xp, c, yp, settings))
+        best = _keep_better(best, xp, yp, _score(data, xp, c, yp, settings))
+        return j + 1, xp, yp, best, settled
+
+    def pending(carry):
+        j, _, _, _, settled = carry
+        return (j < 2 * P) & ~settled
 
     if P == 0:
         return best
-    return jax.lax.fori_loop(0, 2 * P, step, (x, y, best))[2]
+    start = (jnp.asarray(0), x, y, best, jnp.asarray(False))
+    return jax.lax.while_loop(pending, step, start)[3]
 
 
 def solve(data: QpData, theta: jax.Array, start: AdmmState, settings: AdmmSettings) -> QpSolution:
@@ -691,14 +704,20 @@ def solve(data: QpData, theta: jax.Array, start: AdmmState, settings: AdmmSettin
         best = _keep_better(best, x, y, _score(data, x, c, y, s))
         return state, _polish(data, x, c, y, s, best), rounds + 1
 
-    def pending(carry):
+    feas = feasible(data, theta, s.feas_tol)
+
+    def pending(carry):  # an infeasible sample (x_obs or u_prev off its box) never converges
         _, best, rounds = carry
-        return (rounds == 0) | ((rounds <= s.retry_rounds) & (best[2] > 1.0))
+        return (rounds == 0) | ((rounds <= s.retry_rounds) & (best[2] > 1.0) & feas)
 
     x0 = x_step(start)
     best = (x0, start.y, jnp.asarray(jnp.inf, dtype=x0.dtype))
     _, best, _ = jax.lax.while_loop(pending, round_, (start, best, jnp.asarray(0)))
     x, y, _ = best
+    # Box rows are unit rows on x: move x onto its bounds (by at most the primal tolerance),
+    # so a hard bound holds exactly, as an interior-point solution does.
+    box, A_box = _blocks(data, data.A @ x + c)[3], _blocks(data, data.A.T)[3]
+    x = x + A_box @ (jnp.clip(box, data.lo, data.hi) - box)
     prim, dual, ok = residuals(data, x, c, y, s)
     chk = data.chk_A @ x + data.chk_c0 + data.chk_C @ theta
     held = jnp.all((chk >= data.chk_lo - s.feas_tol) & (chk <= data.chk_hi + s.feas_tol))
@@ -708,7 +727,7 @@ def solve(data: QpData, theta: jax.Array, start: AdmmState, settings: AdmmSettin
         prim_res=prim,
         dual_res=dual,
         converged=ok & held,
-        feasible=feasible(data, theta, s.feas_tol),
+        feasible=feas,
     )
 
 

@@ -18,6 +18,7 @@ record it and `failed_node` names the first such node.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -195,7 +196,40 @@ def fly_chunked(
     return jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:])[:n], out)
 
 
-fly_chunked_jit = jax.jit(fly_chunked, static_argnames=("settings",))
+@partial(jax.jit, static_argnames=("settings",))
+def fly_sharded(
+    problems: QpData,
+    nominal_u: jax.Array,
+    x0: jax.Array,
+    wind: jax.Array,
+    maps: SubstepMaps,
+    settings: AdmmSettings,
+) -> TrackingFlights:
+    """`fly_chunked` with the sample axis split evenly across the visible devices (one XLA
+    host device per core on CPU: see the CLI), every device flying its share in chunks; the
+    batch is padded to a multiple of the device count and cut back."""
+    devices = jax.devices()
+    n, d = wind.shape[0], len(devices)
+    x_all = jnp.broadcast_to(jnp.asarray(x0, dtype=float), (n, 6))
+    if d == 1:
+        return fly_chunked(problems, nominal_u, x_all, wind, maps, settings)
+    pad = -n % d
+    x_all = jnp.concatenate([x_all, jnp.broadcast_to(x_all[-1:], (pad, 6))])
+    w_all = jnp.concatenate([wind, jnp.broadcast_to(wind[-1:], (pad, *wind.shape[1:]))])
+    mesh = jax.sharding.Mesh(np.array(devices), ("samples",))
+    spec, shared = jax.sharding.PartitionSpec("samples"), jax.sharding.PartitionSpec()
+
+    def local(problems, nominal_u, x, w, maps):
+        return fly_chunked(problems, nominal_u, x, w, maps, settings)
+
+    out = jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(shared, shared, spec, spec, shared),
+        out_specs=spec,
+        check_vma=False,
+    )(problems, nominal_u, x_all, w_all, maps)
+    return jax.tree_util.tree_map(lambda a: a[:n], out)
 
 
 def batched_tracking_flights(
@@ -218,4 +252,4 @@ def batched_tracking_flights(
         raise ValueError(f"wind: expected shape (n, {N}, {S}, 3), got {wind.shape}")
     problems = tracking_problems(scenario, scp_config, nominal, horizon, margin, settings)
     x0 = jnp.asarray(scenario.x_init, dtype=float)
-    return fly_chunked_jit(problems, jnp.asarray(nominal.u, dtype=float), x0, wind, maps, settings)
+    return fly_sharded(problems, jnp.asarray(nominal.u, dtype=float), x0, wind, maps, settings)

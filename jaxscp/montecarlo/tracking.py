@@ -2,7 +2,7 @@
 loop of `jaxscp.batched.tracking` flown through the sampled winds, measured by the metrics module.
 
 Unlike the linear-feedback policies of `rollout.POLICIES` these solve a convex subproblem per
-node and sample (about 100-200 closed-loop samples per second on 2 CPU cores), so they fly only
+node and sample (a few thousand closed-loop samples per second on 2 CPU cores), so they fly only
 the first `tracking_samples` samples of each wind class's batch, the very winds every other
 strategy meets there. Per-sample metrics are `jaxscp.metrics.flight_metrics` (vmapped) of the
 flown node states, ramps and sub-step path, plus the solver's flags:
@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxscp.batched.qp import AdmmSettings, QpData
-from jaxscp.batched.tracking import TrackingFlights, fly_chunked_jit, tracking_problems
+from jaxscp.batched.tracking import TrackingFlights, fly_sharded, tracking_problems
 from jaxscp.config import Scenario, ScpConfig
 from jaxscp.metrics import flight_metrics
 from jaxscp.simulate import SubstepMaps, substep_maps
@@ -105,9 +105,7 @@ class TrackingPlan:
     def fly(self, wind: jax.Array) -> TrackingFlights:
         """Closed-loop flights through winds (n, N, P, 3), P expanded to the sub-steps."""
         wind = expand_wind(wind, self.maps.n_substeps)
-        return fly_chunked_jit(
-            self.problems, self.nominal_u, self.x0, wind, self.maps, self.settings
-        )
+        return fly_sharded(self.problems, self.nominal_u, self.x0, wind, self.maps, self.settings)
 
 
 def make_plans(
