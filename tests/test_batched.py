@@ -179,3 +179,50 @@ def test_bench_rows(paper, nominal):
     assert row["baseline"] == "cvxpy_one_at_a_time"
     assert row["value"] > 0 and row["baseline_value"] > 0
     assert row["ratio"] == pytest.approx(row["value"] / row["baseline_value"])
+
+
+SHARDED = """
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp, numpy as np
+from pathlib import Path
+from jaxscp.batched.bench import paper_winds
+from jaxscp.batched.qp import AdmmSettings
+from jaxscp.batched.tracking import fly_chunked, fly_sharded, tracking_problems
+from jaxscp.scp import ScpEngine
+from jaxscp.simulate import substep_maps
+from jaxscp.study import load_study, nominal_segment
+
+assert len(jax.devices()) == 2
+study = load_study(Path("studies/paper.toml"))
+s = study.scenario
+nominal = ScpEngine(s, study.scp).solve(nominal_segment(s)).trajectory
+settings = AdmmSettings(chunk=2)
+maps = substep_maps(s, 4)
+wind = jnp.asarray(paper_winds(s, 5, 4, 1.0, seed=3))  # odd: the last device's share is padded
+problems = tracking_problems(s, study.scp, nominal, 2, 1.0, settings)
+args = (problems, jnp.asarray(nominal.u), jnp.asarray(nominal.x[0]), wind, maps)
+two = fly_sharded(*args, settings)
+x0 = jnp.broadcast_to(args[2], (5, 6))
+one = jax.jit(fly_chunked, static_argnames="settings")(*args[:2], x0, *args[3:], settings)
+assert two.x.shape == (5, s.n_intervals + 1, 6)
+assert bool(jnp.all(two.ok)) and bool(jnp.all(one.ok))
+for name in ("x", "u_start", "u_end", "path"):
+    np.testing.assert_allclose(getattr(two, name), getattr(one, name), atol=1e-9, err_msg=name)
+print("sharded ok")
+"""
+
+
+def test_sample_axis_sharded_over_two_host_devices():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    root = Path(__file__).parent.parent
+    out = subprocess.run(
+        [sys.executable, "-c", SHARDED], env=env, cwd=root, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "sharded ok" in out.stdout
