@@ -206,3 +206,30 @@ def test_bad_settings_against_the_scenario(paper):
     assert "\n" not in str(err.value)
     # without a tracking strategy, tracking_samples is not held against samples
     mc_config(strategies=["lqr"], tracking_samples=5000)
+
+
+@pytest.mark.slow
+def test_statistics_of_a_few_hundred_samples_equal_cvxpy(paper, nominal, engine):
+    """The summary row of tracking_scp_margin over 200 sampled winds, flown by the batched
+    closed loop and by cvxpy one problem at a time, agree (collisions exactly)."""
+    from jaxscp.montecarlo.stats import summary_row
+
+    cfg = mc_config(wind_classes=["piecewise_interval"], samples=200, tracking_samples=200)
+    w = winds(cfg, paper.scenario, "piecewise_interval", 200)
+    (plan,) = tracking.make_plans(
+        paper.scenario, paper.scp, nominal, ("tracking_scp_margin",), 2, 1.0, S
+    ).values()
+    ours = tracking.sample_metrics(paper.scenario, plan.fly(jnp.asarray(w)))
+    flights = [cvxpy_flight(engine, nominal, wi, 2, 1.0) for wi in w]
+    ref = [f.metrics(paper.scenario).to_dict() for f in flights]
+    theirs = {k: np.array([r[k] for r in ref]) for k in ref[0]}
+    theirs["saturated"] = np.array([f.saturated for f in flights])
+    for k in METRICS:
+        np.testing.assert_allclose(ours[k], theirs[k], rtol=1e-6, atol=1e-6, err_msg=k)
+    a = summary_row("m", "c", "drift", 1.0, ours, funnel=False)
+    b = summary_row("m", "c", "drift", 1.0, theirs, funnel=False)
+    assert a["collisions"] == b["collisions"] and a["saturation_rate"] == b["saturation_rate"]
+    for k, v in b.items():
+        if isinstance(v, float) and np.isfinite(v):
+            assert a[k] == pytest.approx(v, rel=1e-6, abs=1e-6), k
+    assert not np.any(ours["solver_flagged"])
