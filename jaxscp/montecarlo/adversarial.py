@@ -8,7 +8,6 @@ searched at once (vmap); the best point seen at any step is kept.
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
 from typing import Literal
 
 import jax
@@ -33,11 +32,10 @@ class WorstCase:
     evaluations: int  # gradient evaluations spent
 
 
-def _project_wind(w: jax.Array, spec: WindSpec) -> jax.Array:
-    mask = jnp.zeros(3).at[jnp.array(spec.axes)].set(1.0)
+def _project_wind(w: jax.Array, mask: jax.Array, w_max: jax.Array) -> jax.Array:
     w = w * mask
     norm = jnp.linalg.norm(w, axis=-1, keepdims=True)
-    return w * jnp.minimum(1.0, spec.w_max / jnp.maximum(norm, 1e-300))
+    return w * jnp.minimum(1.0, w_max / jnp.maximum(norm, 1e-300))
 
 
 def _project_eta(eta: jax.Array, q_inv0: jax.Array, c0: jax.Array) -> jax.Array:
@@ -45,25 +43,28 @@ def _project_eta(eta: jax.Array, q_inv0: jax.Array, c0: jax.Array) -> jax.Array:
     return eta / jnp.sqrt(jnp.maximum(r, 1.0))
 
 
-@partial(jax.jit, static_argnames=("spec", "objective", "free_eta"))
-def _step(plant, ref, policy, w, eta, step, spec, objective, free_eta):
+@jax.jit
+def _step(plant, ref, policy, w, eta, step, mask, w_max, ratio):
+    """One projected ascent step for every start. The objective is a traced flag (`ratio`:
+    the containment ratio with eta0 free in E_0; else penetration, eta0 fixed), so one
+    compilation serves every strategy and both objectives."""
+
     def value(w1, eta1):
-        m = fly(plant, ref, policy, w1, eta1, with_ratio=objective == "ratio")
-        v = -m.min_clearance_path if objective == "penetration" else m.ratio_max_after_start
-        return v, m
+        m = fly(plant, ref, policy, w1, eta1, with_ratio=True)
+        return jnp.where(ratio, m.ratio_max_after_start, -m.min_clearance_path), m
 
     grad = jax.vmap(jax.value_and_grad(value, argnums=(0, 1), has_aux=True))
     (v, m), (gw, geta) = grad(w, eta)
     gnorm = jnp.linalg.norm(gw, axis=-1, keepdims=True)
-    w_next = _project_wind(w + step * spec.w_max * gw / jnp.maximum(gnorm, 1e-300), spec)
-    if free_eta:
-        q0 = jnp.linalg.inv(ref.q_inv[0])
-        qg = geta @ q0
-        scale = jnp.sqrt(jnp.maximum(jnp.sum(qg * geta, axis=-1, keepdims=True), 1e-300))
-        eta_next = eta + step * qg / scale / jnp.sqrt(ref.c[0])
-        eta_next = jax.vmap(_project_eta, in_axes=(0, None, None))(eta_next, ref.q_inv[0], ref.c[0])
-    else:
-        eta_next = eta
+    w_next = _project_wind(w + step * w_max * gw / jnp.maximum(gnorm, 1e-300), mask, w_max)
+    q_inv0 = jnp.where(ratio, ref.q_inv[0], jnp.eye(6, dtype=w.dtype))  # no funnel: unused
+    c0 = jnp.where(ratio, ref.c[0], 1.0)
+    qg = geta @ jnp.linalg.inv(q_inv0)
+    scale = jnp.sqrt(jnp.maximum(jnp.sum(qg * geta, axis=-1, keepdims=True), 1e-300))
+    moved = jax.vmap(_project_eta, in_axes=(0, None, None))(
+        eta + step * qg / scale / jnp.sqrt(c0), q_inv0, c0
+    )
+    eta_next = jnp.where(ratio, moved, eta)
     return w_next, eta_next, v, m.min_clearance_path, m.ratio_max_after_start
 
 
@@ -91,11 +92,13 @@ def search(
         eta = boundary_deviations(ke, idx, q0, ref.c[0], 1.0)
     else:
         eta = jnp.zeros((n_starts, 6), dtype)
+    mask = jnp.zeros(3, dtype).at[jnp.array(spec.axes)].set(1.0)
+    w_max = jnp.asarray(spec.w_max, dtype)
     best = None
     for i in range(n_steps + 1):
-        step = 0.5 * (0.05 / 0.5) ** (i / max(n_steps, 1))
+        step = jnp.asarray(0.5 * (0.05 / 0.5) ** (i / max(n_steps, 1)), dtype)
         w_next, eta_next, v, clear, ratio = _step(
-            plant, ref, policy, w, eta, step, spec, objective, free_eta
+            plant, ref, policy, w, eta, step, mask, w_max, jnp.asarray(free_eta)
         )
         v = np.asarray(v)
         j = int(np.argmax(v))

@@ -219,9 +219,9 @@ def _coefficients(plant: Plant, pieces: int, dtype: Any) -> dict[str, dict[str, 
 def _affine(c, x0, v0, us, du, w, i):
     """One axis of the closed form: vectors over the sub-steps (or the last one)."""
     out = c["x"] * x0 + c["v"] * v0 + c["us"] * us + c["du"] * du + c["z"][:, i]
-    for q in range(w.shape[0]):
-        out = out + c["w"][:, q] * w[q]
-    return out
+    if w.shape[0] == 1:
+        return out + c["w"][:, 0] * w[0]
+    return out + c["w"] @ w  # a (sub-steps x pieces) product: a matmul over the batch
 
 
 def fly(
