@@ -1,0 +1,116 @@
+"""Markdown tables of the result CSVs, and their refresh between markers in a document
+(`<!-- NAME -->` ... `<!-- /NAME -->`). Reads results only; never runs a study."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import pandas as pd
+
+MISSING = "—"
+
+
+def _num(value: object, fmt: str) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)) or value is pd.NA:
+        return MISSING
+    return format(value, fmt)
+
+
+def _markdown(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def montecarlo_table(summary: pd.DataFrame) -> str:
+    """The Monte Carlo summary (`summary.csv`) as a Markdown table, one row per strategy and
+    wind class."""
+    header = [
+        "strategy",
+        "wind class",
+        "n",
+        "collisions (rate, 95 % CI)",
+        "fuel mean / p95 (N)",
+        "terminal error p95",
+        "min clearance p01 / min (m)",
+        "escapes (CI high), ratio max",
+        "adversarial min clearance / ratio",
+        "solver-flagged samples",
+    ]
+    rows = []
+    for r in summary.to_dict("records"):
+        escapes = MISSING
+        if not pd.isna(r["escapes"]):
+            ci, ratio = _num(r["escape_ci_high"], ".1e"), _num(r["ratio_max"], ".4f")
+            escapes = f"{int(r['escapes'])} (≤ {ci}), {ratio}"
+        flagged = r.get("solver_flagged", float("nan"))
+        rows.append(
+            [
+                str(r["strategy"]),
+                str(r["wind_class"]),
+                str(int(r["n"])),
+                f"{int(r['collisions'])} ({r['collision_rate']:.3f}, "
+                f"{r['collision_ci_low']:.3f}–{r['collision_ci_high']:.3f})",
+                f"{r['fuel_mean']:.2f} / {r['fuel_p95']:.2f}",
+                f"{r['terminal_error_p95']:.3f}",
+                f"{r['min_clearance_p01']:.3f} / {r['min_clearance_min']:.3f}",
+                escapes,
+                f"{_num(r['adversarial_min_clearance'], '.3f')} / "
+                f"{_num(r['adversarial_ratio_max'], '.7f')}",
+                MISSING if pd.isna(flagged) else str(int(flagged)),
+            ]
+        )
+    return _markdown(header, rows)
+
+
+def bench_table(bench: pd.DataFrame) -> str:
+    """`bench.csv` as a Markdown table."""
+    header = ["measure", "value", "unit", "baseline", "baseline value", "ratio"]
+    rows = [
+        [
+            str(r["name"]),
+            _num(r["value"], ".4g"),
+            str(r["unit"]),
+            "" if pd.isna(r["baseline"]) else str(r["baseline"]),
+            "" if pd.isna(r["baseline_value"]) else _num(r["baseline_value"], ".4g"),
+            "" if pd.isna(r["ratio"]) else _num(r["ratio"], ".3g"),
+        ]
+        for r in bench.to_dict("records")
+    ]
+    return _markdown(header, rows)
+
+
+# marker -> (CSV under the results root, table maker)
+TABLES: dict[str, tuple[str, Callable[[pd.DataFrame], str]]] = {
+    "MC_TABLE": ("montecarlo/summary.csv", montecarlo_table),
+    "BENCH_TABLE": ("bench/bench.csv", bench_table),
+}
+
+
+def replace_between(text: str, marker: str, body: str) -> str:
+    """`text` with everything between `<!-- marker -->` and `<!-- /marker -->` replaced by
+    `body`; ValueError if the pair is missing."""
+    start, end = f"<!-- {marker} -->", f"<!-- /{marker} -->"
+    i, j = text.find(start), text.find(end)
+    if i < 0 or j < i:
+        raise ValueError(f"{marker}: no '{start}' ... '{end}' pair in the document")
+    return text[: i + len(start)] + "\n" + body + "\n" + text[j:]
+
+
+def refresh(document: Path, results: Path) -> list[str]:
+    """Rewrite every table of `TABLES` whose marker pair the document has, from the CSVs
+    under `results`; returns the markers rewritten."""
+    text = Path(document).read_text()
+    done = []
+    for marker, (csv, make) in TABLES.items():
+        if f"<!-- {marker} -->" not in text:
+            continue
+        path = Path(results) / csv
+        if not path.exists():
+            raise FileNotFoundError(f"{marker}: {path} does not exist (run the study first)")
+        text = replace_between(text, marker, make(pd.read_csv(path)))
+        done.append(marker)
+    Path(document).write_text(text)
+    return done

@@ -1,0 +1,76 @@
+"""Markdown tables of the result CSVs and their refresh between markers."""
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from jaxscp import report
+from jaxscp.montecarlo.stats import SUMMARY_COLUMNS
+
+ROOT = Path(__file__).parent.parent
+
+
+def summary(**kw):
+    row = {c: np.nan for c in SUMMARY_COLUMNS}
+    row.update(
+        strategy="lqr",
+        wind_class="constant",
+        n=100,
+        collisions=3,
+        collision_rate=0.03,
+        collision_ci_low=0.00622,
+        collision_ci_high=0.0852,
+        fuel_mean=199.123,
+        fuel_p95=201.0,
+        terminal_error_p95=0.5,
+        min_clearance_p01=-0.25,
+        min_clearance_min=-0.3,
+    )
+    row.update(kw)
+    return pd.DataFrame([row])
+
+
+def test_montecarlo_row_formats_and_missing_values():
+    (line,) = report.montecarlo_table(summary()).splitlines()[2:]
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[:7] == [
+        "lqr",
+        "constant",
+        "100",
+        "3 (0.030, 0.006–0.085)",
+        "199.12 / 201.00",
+        "0.500",
+        "-0.250 / -0.300",
+    ]
+    assert cells[7:] == ["—", "— / —", "—"]  # no funnel, no adversarial search, no solver
+    funnel = summary(escapes=0, escape_ci_high=3.7e-4, ratio_max=0.96, solver_flagged=2)
+    cells = report.montecarlo_table(funnel).splitlines()[2].strip("|").split("|")
+    assert cells[7].strip() == "0 (≤ 3.7e-04), 0.9600" and cells[9].strip() == "2"
+
+
+def test_replace_between_keeps_the_rest_and_needs_both_markers():
+    text = "a\n<!-- T -->\nold\n<!-- /T -->\nb\n"
+    assert report.replace_between(text, "T", "new") == "a\n<!-- T -->\nnew\n<!-- /T -->\nb\n"
+    with pytest.raises(ValueError, match="T: no"):
+        report.replace_between("a\n<!-- T -->\n", "T", "new")
+
+
+def test_refresh_rewrites_marked_tables_only(tmp_path):
+    (tmp_path / "montecarlo").mkdir()
+    summary().to_csv(tmp_path / "montecarlo" / "summary.csv", index=False)
+    doc = tmp_path / "doc.md"
+    doc.write_text("intro\n<!-- MC_TABLE -->\nstale\n<!-- /MC_TABLE -->\nend\n")
+    assert report.refresh(doc, tmp_path) == ["MC_TABLE"]
+    text = doc.read_text()
+    assert "stale" not in text and "| lqr | constant | 100 |" in text
+    assert text.startswith("intro\n") and text.endswith("end\n")
+
+
+def test_readme_tables_are_the_committed_results():
+    """The README shows what results/ holds (refresh it with `jaxscp report`)."""
+    text = (ROOT / "README.md").read_text()
+    for marker, (csv, make) in report.TABLES.items():
+        shown = text.split(f"<!-- {marker} -->\n")[1].split(f"\n<!-- /{marker} -->")[0]
+        assert shown == make(pd.read_csv(ROOT / "results" / csv)), marker
