@@ -3,6 +3,9 @@
 All three fly the paper scenario (planar box, y-wind |w| <= 1 m/s, drift) with LQR feedback,
 20 sub-steps per interval and path clearance at every sub-step, in float64, in the same run.
 Wind is sampled beforehand (its rate is a row of its own); JAX times exclude compilation.
+Without --quick also the solver strategies: batched tracking-style SCP, and receding-horizon
+SCP through the executors (a local process pool, a dask LocalCluster), each against cvxpy one
+problem at a time in this process on the same winds.
 """
 
 from __future__ import annotations
@@ -16,10 +19,12 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from jaxscp.config import Scenario
+from jaxscp.config import Scenario, ScpConfig
+from jaxscp.executor import Executor
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import rollout
 from jaxscp.simulate import substep_maps
+from jaxscp.trajectory import Trajectory
 from jaxscp.wind import WindSpec, sample_wind
 
 log = logging.getLogger("jaxscp")
@@ -97,6 +102,90 @@ def _jax_rate(
     return best, clear
 
 
+def receding_bench_rows(
+    scenario: Scenario,
+    scp: ScpConfig,
+    nominal: Trajectory,
+    wind: np.ndarray,
+    n_substeps: int,
+    executors: dict[str, Executor],
+    n_serial: int,
+) -> list[tuple]:
+    """Closed-loop `receding_scp` samples per second on each executor (row name -> executor;
+    workers warmed up first: engines built, code compiled) through winds (n, N, P, 3), and of
+    `closed_loop.fly(RecedingScp)` one flight after another in this process on the first
+    `n_serial` of them (engine built beforehand); plus the largest difference between any
+    executor's path clearances and the serial flights' (the flights are the same: 0)."""
+    from jaxscp.montecarlo import receding
+    from jaxscp.scp import ScpEngine
+
+    wind = np.asarray(wind, dtype=np.float64)
+    args = (scenario, scp, nominal)
+    rates, metrics = {}, {}
+    for name, ex in executors.items():
+        warm = {f"warm{i}": wind[:1] for i in range(ex.n_workers)}  # a task per worker
+        receding.evaluate(ex, *args, warm, n_substeps)
+        t0 = time.perf_counter()
+        m, _, _ = receding.evaluate(ex, *args, {"bench": wind}, n_substeps)
+        rates[name] = len(wind) / (time.perf_counter() - t0)
+        metrics[name] = m["bench"]
+
+    engine = ScpEngine(scenario, scp)
+    maps = substep_maps(scenario, n_substeps)
+    expanded = np.repeat(wind[:n_serial], n_substeps // wind.shape[2], axis=2)
+    receding.fly_receding(engine, nominal, expanded[0], maps)  # build the cvxpy problems
+    t0 = time.perf_counter()
+    flights = [receding.fly_receding(engine, nominal, w, maps) for w in expanded]
+    serial_rate = n_serial / (time.perf_counter() - t0)
+    serial, _ = receding.sample_metrics(scenario, flights)
+    clear = serial["min_clearance_path"]
+    diff = max(
+        (
+            float(np.max(np.abs(m["min_clearance_path"][:n_serial] - clear)))
+            for m in metrics.values()
+        ),
+        default=0.0,
+    )
+    rows = [
+        (name, r, "samples/s", "cvxpy_one_at_a_time", serial_rate, r / serial_rate)
+        for name, r in rates.items()
+    ]
+    rows.append(
+        ("cvxpy_one_at_a_time_receding_samples_per_s", serial_rate, "samples/s", "", np.nan, np.nan)
+    )
+    rows.append(("max_abs_diff_receding_scp_min_clearance", diff, "m", "", np.nan, np.nan))
+    return rows
+
+
+def _receding_rows(scenario, scp, nominal, wind, n_substeps) -> list[tuple]:
+    """The receding-horizon rows: a local pool with a process per core and, with
+    dask.distributed, a LocalCluster with as many single-threaded worker processes."""
+    import contextlib
+
+    import distributed
+
+    from jaxscp.executor import DaskExecutor, LocalExecutor, cpu_count
+
+    n = cpu_count()
+    with contextlib.ExitStack() as stack:
+        executors: dict[str, Executor] = {
+            "receding_scp_samples_per_s": stack.enter_context(LocalExecutor(n))
+        }
+        cluster = stack.enter_context(
+            distributed.LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+            )
+        )
+        executors[f"receding_scp_samples_per_s_dask_local_{n}"] = stack.enter_context(
+            DaskExecutor(cluster.scheduler_address)
+        )
+        return receding_bench_rows(scenario, scp, nominal, wind, n_substeps, executors, 8)
+
+
 def run_bench(results_root: Path, quick: bool) -> Path:
     """Measure and write results_root/bench/bench.csv; returns the folder."""
     from jaxscp.scp import ScpEngine
@@ -170,13 +259,18 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     if not quick:  # batched tracking-style SCP against cvxpy one problem at a time
         from jaxscp.batched.bench import tracking_bench_rows
 
-        for r in tracking_bench_rows(scenario, study.scp, nominal, 2000):
+        tracking_rows = tracking_bench_rows(
+            scenario, study.scp, nominal, 10_000, n_substeps=S, n_cvxpy=10
+        )
+        for r in tracking_rows:
             table.append(
                 (r["name"], r["value"], r["unit"], r["baseline"], r["baseline_value"], r["ratio"])
             )
             table.append(
                 ("tracking_scp_margin_ok_share", r["ok_share"], "fraction", "", np.nan, np.nan)
             )
+        # receding-horizon SCP through the executors, the LQR rows' first winds
+        table.extend(_receding_rows(scenario, study.scp, nominal, np.asarray(wind_large[:32]), S))
     table.append(("max_abs_diff_numpy_min_clearance", agree_np, "m", "", np.nan, np.nan))
     table.append(("max_abs_diff_python_min_clearance", agree_py, "m", "", np.nan, np.nan))
     table.append(("max_abs_diff_numpy_min_clearance_substep", agree_sub, "m", "", np.nan, np.nan))
@@ -186,6 +280,8 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     frame.to_csv(folder / "bench.csv", index=False, float_format="%.6g")
     for row in table:
         log.info("bench: %s = %.4g %s (baseline %s)", row[0], row[1], row[2], row[3] or "-")
-    if max(agree_np, agree_py, agree_sub) > 1e-8:
-        raise RuntimeError(f"bench: implementations disagree by {max(agree_np, agree_py):.3g} m")
+    receding_diff = [r[1] for r in table if r[0] == "max_abs_diff_receding_scp_min_clearance"]
+    worst = max(agree_np, agree_py, agree_sub, *receding_diff)
+    if worst > 1e-8:
+        raise RuntimeError(f"bench: implementations disagree by {worst:.3g} m")
     return folder

@@ -19,6 +19,12 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--results", type=Path, default=RESULTS, help="results root folder")
     run.add_argument("--samples-csv", action="store_true", help="also write per-sample rows")
     run.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    run.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="dask.distributed scheduler for the strategies run through an executor "
+        "(receding_scp); overrides the study's montecarlo.scheduler",
+    )
     bench = sub.add_parser("bench", help="measure throughput into results/bench/bench.csv")
     bench.add_argument("--results", type=Path, default=RESULTS)
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
@@ -34,6 +40,20 @@ def _one_host_device_per_core() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}"
 
 
+def _compilation_cache(jax) -> None:
+    """Keep compiled XLA programs between runs (a study's second run skips most compilation):
+    in $JAXSCP_CACHE_DIR, else $XDG_CACHE_HOME/jaxscp/xla (~/.cache/jaxscp/xla);
+    JAXSCP_CACHE_DIR=off disables it, and a JAX_COMPILATION_CACHE_DIR of the user's wins."""
+    folder = os.environ.get("JAXSCP_CACHE_DIR")
+    if folder == "off" or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    if not folder:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        folder = os.path.join(base, "jaxscp", "xla")
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
@@ -41,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    _compilation_cache(jax)
     from jaxscp.config import ConfigError
     from jaxscp.scp import ScpError
     from jaxscp.study import RunOptions, StudyFailed, load_study, run_study
@@ -51,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
             options = RunOptions(
                 samples_csv=args.samples_csv,
                 progress=not args.no_progress,
+                scheduler=args.scheduler,
             )
             folder = run_study(study, args.results, options)
             print(f"wrote {folder}")

@@ -332,6 +332,13 @@ class ScpEngine:
             self._problems[key] = ConvexSubproblem(self.scenario, self.config, *key)
         return self._problems[key]
 
+    def reset_solver_state(self) -> None:
+        """Forget the solver objects cvxpy keeps between solves of the cached problems (a
+        re-solve updates them in place), so the next solves do not depend on earlier ones:
+        a flight started after a reset is the same in any process, after any other flights."""
+        for sub in self._problems.values():
+            sub.problem._solver_cache.clear()
+
     def subproblem_for(self, segment: Segment) -> ConvexSubproblem:
         """The cached subproblem matching `segment`'s structure, its data set from `segment`."""
         sub = self.subproblem(

@@ -3,6 +3,7 @@ atomically written result folder."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import logging
@@ -28,6 +29,7 @@ from jaxscp.config import (
     scenario_from_mapping,
     to_mapping,
 )
+from jaxscp.executor import check_address
 from jaxscp.lqr import LqrConfig
 from jaxscp.scp import ScpEngine, ScpResult, Segment
 from jaxscp.trajectory import Trajectory
@@ -69,6 +71,11 @@ class RunOptions:
 
     samples_csv: bool = False  # also write per-sample rows
     progress: bool = True  # show progress bars on stderr
+    scheduler: str | None = None  # dask scheduler address; overrides the study's, "" a local pool
+
+    def __post_init__(self) -> None:
+        if self.scheduler:
+            check_address(self.scheduler, "--scheduler")
 
 
 @dataclass(kw_only=True)
@@ -82,6 +89,7 @@ class StudyContext:
     out_dir: Path
     options: RunOptions
     shared: dict[str, Any] = field(default_factory=dict)  # results handed between sections
+    resources: dict[str, Any] = field(default_factory=dict)  # table name -> what `prepare` opened
 
 
 def section_module(name: str):
@@ -164,12 +172,23 @@ class StudyFailed(RuntimeError):
 
 
 def run_study(study: Study, results_root: Path, options: RunOptions | None = None) -> Path:
-    """Run every part of `study` into `results_root/<name>`, written whole or not at all."""
+    """Run every part of `study` into `results_root/<name>`, written whole or not at all.
+    A section module's optional `prepare(cfg, options)` (a context manager: an executor, say)
+    is entered before any work, so a resource that cannot be had fails the run at once."""
+    options = options or RunOptions()
+    with contextlib.ExitStack() as stack:
+        resources = {}
+        for key, cfg in study.sections.items():
+            prepare = getattr(section_module(key), "prepare", None)
+            if prepare is not None:
+                resources[key] = stack.enter_context(prepare(cfg, options))
+        return _run(study, Path(results_root), options, resources)
+
+
+def _run(study: Study, results_root: Path, options: RunOptions, resources: dict) -> Path:
     from jaxscp import plotting  # matplotlib only when a study actually runs
     from jaxscp.metrics import plan_metrics
 
-    options = options or RunOptions()
-    results_root = Path(results_root)
     results_root.mkdir(parents=True, exist_ok=True)
     final = results_root / study.name
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{study.name}-", dir=results_root))
@@ -201,6 +220,7 @@ def run_study(study: Study, results_root: Path, options: RunOptions | None = Non
             engine=engine,
             out_dir=tmp,
             options=options,
+            resources=resources,
         )
         sections_manifest = {}
         for key, cfg in study.sections.items():

@@ -1,8 +1,11 @@
+import os
+
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+os.environ.setdefault("JAXSCP_CACHE_DIR", "off")  # the CLI under test writes no user cache
 
 
 @pytest.fixture(scope="session")

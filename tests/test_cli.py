@@ -189,6 +189,68 @@ def test_non_convergence_is_an_error(tmp_path, capsys):
     assert leftovers(results) == []
 
 
+RECEDING_TABLE = """
+[montecarlo]
+strategies = ["receding_scp"]
+wind_classes = ["constant"]
+samples = 4
+receding_samples = 2
+"""
+
+
+def closed_port() -> int:
+    """A local TCP port with nothing listening on it."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("where", ["cli", "study"])
+def test_unreachable_scheduler_fails_before_any_work(tmp_path, capsys, monkeypatch, where):
+    import jaxscp.study
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("the study started work before connecting to the scheduler")
+
+    monkeypatch.setattr(jaxscp.study, "ScpEngine", no_work)
+    address = f"tcp://127.0.0.1:{closed_port()}"
+    text = foundation_toml() + RECEDING_TABLE
+    if where == "study":
+        text += f'scheduler = "{address}"\n'
+    study = tmp_path / "paper.toml"
+    study.write_text(text)
+    results = tmp_path / "results"
+    argv = ["run", str(study), "--results", str(results), "--no-progress"]
+    rc = main(argv + (["--scheduler", address] if where == "cli" else []))
+    assert rc != 0
+    assert_one_line_error(capsys.readouterr().err, f"scheduler {address}: cannot connect")
+    assert not results.exists()
+
+
+@pytest.mark.parametrize(
+    ("flag", "line", "words"),
+    [
+        (["--scheduler", "localhost:8786"], "", ["--scheduler", "tcp://HOST:PORT"]),
+        ([], 'scheduler = "127.0.0.1"', ["montecarlo.scheduler", "tcp://HOST:PORT"]),
+        ([], "workers = -2", ["montecarlo.workers", ">= 0"]),
+        ([], "receding_samples = 5", ["montecarlo.receding_samples", "<= samples (4)"]),
+    ],
+)
+def test_bad_executor_settings_through_the_cli(tmp_path, capsys, flag, line, words):
+    table = RECEDING_TABLE
+    if line.startswith("receding_samples"):
+        table, line = table.replace("receding_samples = 2", line), ""
+    study = tmp_path / "paper.toml"
+    study.write_text(foundation_toml() + table + line + "\n")
+    results = tmp_path / "results"
+    rc = main(["run", str(study), "--results", str(results), "--no-progress", *flag])
+    assert rc != 0
+    assert_one_line_error(capsys.readouterr().err, *words)
+    assert not results.exists()
+
+
 # ----------------------------------------------------------------------------------------------
 # A successful run.
 
@@ -285,3 +347,37 @@ def test_run_the_full_paper_study(tmp_path):
     results = tmp_path / "results"
     assert main(["run", str(PAPER), "--results", str(results), "--no-progress"]) == 0
     check_foundation_outputs(PAPER, results)
+
+
+class _Config:
+    def __init__(self):
+        self.values = {}
+
+    def update(self, name, value):
+        self.values[name] = value
+
+
+class _Jax:
+    def __init__(self):
+        self.config = _Config()
+
+
+@pytest.mark.parametrize(
+    "env, expected",
+    [
+        ({"JAXSCP_CACHE_DIR": "/somewhere"}, "/somewhere"),
+        ({"XDG_CACHE_HOME": "/xdg"}, "/xdg/jaxscp/xla"),
+        ({"JAXSCP_CACHE_DIR": "off"}, None),
+        ({"JAX_COMPILATION_CACHE_DIR": "/theirs"}, None),  # JAX reads the user's own setting
+    ],
+)
+def test_compilation_cache_folder(monkeypatch, env, expected):
+    from jaxscp import cli
+
+    for name in ("JAXSCP_CACHE_DIR", "XDG_CACHE_HOME", "JAX_COMPILATION_CACHE_DIR"):
+        monkeypatch.delenv(name, raising=False)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    fake = _Jax()
+    cli._compilation_cache(fake)
+    assert fake.config.values.get("jax_compilation_cache_dir") == expected

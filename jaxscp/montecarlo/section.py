@@ -7,6 +7,13 @@ the first `tracking_samples` of the same batch. Their rows carry the solver colu
 `solver_flagged_nodes`; those columns are in the summary whenever a tracking strategy is, and
 empty for the strategies without a solver. No adversarial search for the tracking strategies
 (no gradient through the ADMM iterations): their adversarial columns stay NaN.
+
+`receding_scp` (`montecarlo.receding`: the SCP re-solved with cvxpy at every node) flies the first
+`receding_samples` of the same batch through an executor: a local pool of `workers` processes, or
+the `dask.distributed` scheduler that `scheduler` (or `jaxscp run --scheduler`) names, connected
+before the study does any work (`prepare`). Its rows carry the same solver columns (present
+whenever a tracking or receding strategy is); no adversarial search for it either. The executor
+changes how fast, never what: the table is the same whichever executor flew the samples.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -24,8 +32,9 @@ import numpy as np
 import pandas as pd
 
 from jaxscp.config import ConfigError, Scenario
+from jaxscp.executor import check_address, open_executor
 from jaxscp.lqr import tracking_gains
-from jaxscp.montecarlo import adversarial, rollout, stats, tracking
+from jaxscp.montecarlo import adversarial, receding, rollout, stats, tracking
 from jaxscp.wind import AXES, WIND_CLASSES, WindSpec, sample_wind
 
 log = logging.getLogger("jaxscp")
@@ -54,6 +63,9 @@ class MonteCarloConfig:
     tracking_horizon: int = 2  # intervals per tracking subproblem (tracking_scp*)
     tracking_margin: float = 1.0  # m, added to every radius by tracking_scp_margin
     tracking_samples: int = 1000  # per wind class: the first of the same `samples`
+    receding_samples: int = 100  # per wind class (receding_scp): the first of the same `samples`
+    scheduler: str = ""  # dask.distributed scheduler for receding_scp, tcp://HOST:PORT; "": local
+    workers: int = 0  # local pool processes for receding_scp; 0: one per CPU core
 
     def __post_init__(self) -> None:
         for name in (
@@ -63,10 +75,11 @@ class MonteCarloConfig:
             "funnel_samples",
             "tracking_horizon",
             "tracking_samples",
+            "receding_samples",
         ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("adversarial_starts", "adversarial_steps", "figure_samples"):
+        for name in ("adversarial_starts", "adversarial_steps", "figure_samples", "workers"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not self.w_max >= 0:
@@ -77,7 +90,7 @@ class MonteCarloConfig:
             )
         if not self.strategies:
             raise ConfigError("strategies: must name at least one strategy")
-        known = (*rollout.POLICIES, *tracking.TRACKING_STRATEGIES)
+        known = (*rollout.POLICIES, *tracking.TRACKING_STRATEGIES, *receding.RECEDING_STRATEGIES)
         for s in self.strategies:
             if s not in known:
                 raise ConfigError(f"strategies: unknown strategy {s!r} (known: {', '.join(known)})")
@@ -88,6 +101,13 @@ class MonteCarloConfig:
                 f"tracking_samples: must be <= samples ({self.samples}), got "
                 f"{self.tracking_samples} (tracking flies the first of the same samples)"
             )
+        if self.receding_strategies and self.receding_samples > self.samples:
+            raise ConfigError(
+                f"receding_samples: must be <= samples ({self.samples}), got "
+                f"{self.receding_samples} (receding flies the first of the same samples)"
+            )
+        if self.scheduler:
+            check_address(self.scheduler)
         if not self.wind_classes:
             raise ConfigError("wind_classes: must name at least one class")
         for c in self.wind_classes:
@@ -108,6 +128,11 @@ class MonteCarloConfig:
     def tracking_strategies(self) -> tuple[str, ...]:
         """The batched-solver strategies among `strategies`."""
         return tuple(s for s in self.strategies if s in tracking.TRACKING_STRATEGIES)
+
+    @property
+    def receding_strategies(self) -> tuple[str, ...]:
+        """The strategies among `strategies` that run through the executor (cvxpy per node)."""
+        return tuple(s for s in self.strategies if s in receding.RECEDING_STRATEGIES)
 
     @property
     def linear_strategies(self) -> tuple[str, ...]:
@@ -148,6 +173,25 @@ def validate(cfg: MonteCarloConfig, scenario: Scenario) -> None:
             "montecarlo.strategies: the tracking strategies need jax_enable_x64 (float64, "
             "set by the CLI)"
         )
+    if cfg.receding_strategies and not jax.config.jax_enable_x64:
+        raise ConfigError(
+            "montecarlo.strategies: receding_scp needs jax_enable_x64 (float64, set by the CLI)"
+        )
+
+
+def prepare(cfg: MonteCarloConfig, options) -> AbstractContextManager:
+    """The executor receding_scp runs on, opened before the study does any work: the scheduler
+    of `options` (the CLI's --scheduler) or of `cfg`, else a local pool of `cfg.workers`.
+    Raises ConfigError when the scheduler cannot be reached."""
+    scheduler = cfg.scheduler if options.scheduler is None else options.scheduler
+    if not cfg.receding_strategies:
+        if scheduler:
+            log.warning(
+                "montecarlo: scheduler %s not used (no strategy runs through the executor)",
+                scheduler,
+            )
+        return nullcontext()
+    return open_executor(scheduler, cfg.workers)
 
 
 def _funnel(ctx, cfg: MonteCarloConfig) -> rollout.Funnel | None:
@@ -187,6 +231,9 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     rollouts = 0
     rows, sample_frames, per_class = [], [], {}
     n_track = cfg.tracking_samples if cfg.tracking_strategies else 0
+    n_rec = cfg.receding_samples if cfg.receding_strategies else 0
+    n_capture = max(n_track, n_rec)  # the first winds of each class, for the solver strategies
+    receding_winds: dict[str, np.ndarray] = {}
     plans = {}
     if n_track:
         t0 = time.perf_counter()
@@ -205,11 +252,11 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
 
     for wind_class in cfg.wind_classes:
         class_key = jax.random.fold_in(key, WIND_CLASSES.index(wind_class))
-        captured: list[np.ndarray] = []  # the first n_track winds of this class's batch
+        captured: list[np.ndarray] = []  # the first n_capture winds of this class's batch
 
         def batch(idx, class_key=class_key, wind_class=wind_class, captured=captured):
             wind = sample_wind(class_key, jnp.asarray(idx), wind_class, spec, dtype)
-            take = int(np.sum(np.asarray(idx) < n_track))
+            take = int(np.sum(np.asarray(idx) < n_capture))
             if take:
                 captured.append(np.asarray(wind[:take], dtype=np.float64))
             return wind, jnp.zeros((len(idx), 6), dtype)
@@ -221,8 +268,8 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                 plant, flights, batch, cfg.samples, cfg.chunk_size, ctx.options.progress, wind_class
             )
             rollouts += cfg.samples * len(flights)
-        elif n_track:
-            batch(np.arange(n_track))
+        elif n_capture:
+            batch(np.arange(n_capture))
         timings["sampled_s"] += time.perf_counter() - t0
         if n_track:
             t0 = time.perf_counter()
@@ -258,14 +305,61 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                         flagged,
                         n_track,
                     )
-        result = {name: result[name] for name in cfg.strategies}
+        if n_rec:
+            receding_winds[wind_class] = np.concatenate(captured)[:n_rec]
+        per_class[wind_class] = result
+    receding_entry = {}
+    if n_rec:
+        t0 = time.perf_counter()
+        keep = min(cfg.figure_samples, n_rec)
+        with _executor(ctx, cfg) as executor:
+            metrics, paths, statuses = _fly_receding(ctx, cfg, executor, receding_winds, keep)
+        timings["receding_s"] = time.perf_counter() - t0
+        for wind_class, m in metrics.items():
+            per_class[wind_class]["receding_scp"] = m
+        if keep:
+            tracking_paths["receding_scp"] = paths
+        samples_run = n_rec * len(cfg.wind_classes)
+        rate = samples_run / max(timings["receding_s"], 1e-9)
+        if statuses.get("solver_failed"):
+            log.warning(
+                "montecarlo: receding_scp: %d re-solves without a plan (the previous plan was "
+                "flown on); those samples are flagged and kept in the statistics",
+                statuses["solver_failed"],
+            )
+        log.info(
+            "montecarlo: receding_scp, %d closed-loop samples on %s, %.3g samples/s (worker "
+            "start-up included); node statuses %s; no adversarial search for it (no gradient "
+            "through the cvxpy solves): adversarial columns NaN",
+            samples_run,
+            executor.description,
+            rate,
+            ", ".join(f"{k} {v}" for k, v in statuses.items()),
+        )
+        receding_entry = {
+            "receding": {
+                "samples_per_class": n_rec,
+                "closed_loop_samples": samples_run,
+                "samples_per_s": rate,
+                "executor": executor.description,
+                "node_statuses": statuses,
+                "solver_flagged": {
+                    wc: int(np.sum(per_class[wc]["receding_scp"]["solver_flagged"]))
+                    for wc in cfg.wind_classes
+                },
+                "adversarial": "skipped: no gradient through the cvxpy solves",
+            }
+        }
+    solver_strategies = (*plans, *cfg.receding_strategies)
+    for wind_class in cfg.wind_classes:
+        result = {name: per_class[wind_class][name] for name in cfg.strategies}
         per_class[wind_class] = result
         for name, m in result.items():
             row = stats.summary_row(
                 name, wind_class, scenario.wind_channel, cfg.w_max, m, name == "funnel"
             )
-            if plans:
-                row.update(tracking.flag_columns(m if name in plans else None))
+            if solver_strategies:
+                row.update(tracking.flag_columns(m if name in solver_strategies else None))
             rows.append(row)
             sample_frames.append(_samples_frame(name, wind_class, m))
     if plans:
@@ -356,7 +450,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                 row["adversarial_ratio_max"] = worst[name]["ratio"].ratio_max
 
     table = stats.summary_table(rows)
-    if plans:
+    if solver_strategies:
         for c in tracking.FLAG_COLUMNS:
             table[c] = pd.array([row.get(c) for row in rows], dtype="Int64")
     table.to_csv(ctx.out_dir / "summary.csv", index=False, float_format="%.6g")
@@ -399,6 +493,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
         "rollouts_per_s": rate,
         **timings,
         **tracking_entry,
+        **receding_entry,
         "devices": [str(d) for d in jax.devices()],
         "adversarial": {
             name: {
@@ -408,6 +503,31 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
             for name, ws in worst.items()
         },
     }
+
+
+def _executor(ctx, cfg: MonteCarloConfig) -> AbstractContextManager:
+    """The executor the study opened (`prepare`), else one opened here."""
+    opened = ctx.resources.get("montecarlo")
+    return nullcontext(opened) if opened is not None else prepare(cfg, ctx.options)
+
+
+def _fly_receding(ctx, cfg: MonteCarloConfig, executor, winds: dict[str, np.ndarray], keep: int):
+    from tqdm import tqdm
+
+    total = sum(len(w) for w in winds.values())
+    with tqdm(
+        total=total, disable=not ctx.options.progress, desc="receding_scp", unit="sample"
+    ) as bar:
+        return receding.evaluate(
+            executor,
+            ctx.study.scenario,
+            ctx.study.scp,
+            ctx.nominal,
+            winds,
+            cfg.n_substeps,
+            keep,
+            bar.update,
+        )
 
 
 def _samples_frame(strategy: str, wind_class: str, m: dict[str, np.ndarray]) -> pd.DataFrame:

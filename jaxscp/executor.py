@@ -1,0 +1,152 @@
+"""Executors for work that is not batched: a local process pool, or a `dask.distributed`
+scheduler. Both run a top-level (picklable) function over a list of tasks and return the results
+in task order; what a task computes must not depend on where it ran."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import re
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any, Protocol
+
+from jaxscp.config import ConfigError
+
+CONNECT_TIMEOUT_S = 5.0  # s, how long a scheduler may take to answer before the run gives up
+_ADDRESS = re.compile(r"^(tcp|tls|inproc|ucx|ws|wss)://[^\s/]+$")
+
+
+def cpu_count() -> int:
+    """CPU cores this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def check_address(address: str, field: str = "scheduler") -> None:
+    """Raise ConfigError unless `address` looks like a scheduler address, e.g. tcp://HOST:PORT."""
+    if not _ADDRESS.match(address):
+        raise ConfigError(
+            f"{field}: expected a scheduler address like tcp://HOST:PORT, got {address!r}"
+        )
+
+
+class Executor(Protocol):
+    """Runs `fn` over tasks; results in task order. Use as a context manager."""
+
+    description: str
+    n_workers: int
+
+    def map(
+        self, fn: Callable[[Any], Any], tasks: Sequence[Any], on_result: Callable | None = None
+    ) -> list[Any]: ...
+
+    def close(self) -> None: ...
+
+    def __enter__(self) -> Executor: ...
+
+    def __exit__(self, *exc: object) -> None: ...
+
+
+class LocalExecutor:
+    """A pool of `workers` processes started with `spawn` (JAX is not fork-safe); one worker
+    runs the tasks in this process. Workers start at the first `map`."""
+
+    def __init__(self, workers: int):
+        if workers < 1:
+            raise ConfigError(f"workers: must be >= 1, got {workers}")
+        self.n_workers = workers
+        self.description = (
+            "in-process (1 worker)" if workers == 1 else f"local process pool, {workers} workers"
+        )
+        self._pool: ProcessPoolExecutor | None = None
+
+    def map(
+        self, fn: Callable[[Any], Any], tasks: Sequence[Any], on_result: Callable | None = None
+    ) -> list[Any]:
+        """`fn(task)` for every task, in task order; `on_result(result)` as each arrives."""
+        out = []
+        if self.n_workers == 1:
+            for task in tasks:
+                out.append(fn(task))
+                if on_result is not None:
+                    on_result(out[-1])
+            return out
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.n_workers, mp_context=multiprocessing.get_context("spawn")
+            )
+        futures = [self._pool.submit(fn, task) for task in tasks]
+        try:
+            for future in futures:
+                out.append(future.result())
+                if on_result is not None:
+                    on_result(out[-1])
+        finally:
+            for future in futures:
+                future.cancel()
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> LocalExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class DaskExecutor:
+    """Tasks through the `dask.distributed` scheduler at `address`. Connects on construction and
+    raises a one-line ConfigError when the scheduler cannot be reached within `timeout` s."""
+
+    def __init__(self, address: str, timeout: float = CONNECT_TIMEOUT_S):
+        check_address(address)
+        try:
+            from distributed import Client
+        except ImportError as err:  # pragma: no cover - a declared dependency
+            raise ConfigError(f"scheduler: needs the distributed package ({err})") from None
+        try:
+            self._client = Client(address, timeout=timeout, set_as_default=False)
+        except Exception as err:  # any failure to connect is the same bad input
+            reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            raise ConfigError(f"scheduler {address}: cannot connect ({reason})") from None
+        self.address = address
+        self.n_workers = max(1, sum(self._client.nthreads().values()))
+        self.description = f"dask scheduler {address}, {self.n_workers} worker threads"
+
+    def map(
+        self, fn: Callable[[Any], Any], tasks: Sequence[Any], on_result: Callable | None = None
+    ) -> list[Any]:
+        """`fn(task)` for every task on the cluster, in task order; `on_result` as above."""
+        futures = self._client.map(fn, list(tasks), pure=False)
+        out = []
+        try:
+            for future in futures:
+                out.append(future.result())
+                if on_result is not None:
+                    on_result(out[-1])
+        finally:
+            self._client.cancel(futures)
+        return out
+
+    def close(self) -> None:
+        self._client.close()
+
+    def __enter__(self) -> DaskExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_executor(scheduler: str, workers: int) -> LocalExecutor | DaskExecutor:
+    """The dask executor at `scheduler`, or with "" a local pool of `workers` processes
+    (0: one per CPU core)."""
+    if scheduler:
+        return DaskExecutor(scheduler)
+    return LocalExecutor(workers or cpu_count())

@@ -1,0 +1,205 @@
+"""`receding_scp` as a Monte Carlo strategy: `RecedingScp` (the SCP re-solved with cvxpy over the
+remaining horizon from every observed node) flown by `jaxscp.closed_loop.fly` through the sampled
+winds, the samples spread over an executor (`jaxscp.executor`: a local process pool, or a dask
+scheduler).
+
+Every node runs a full SCP (up to `[scp] max_iterations` convex solves, warm-started from the
+previous plan): about one closed-loop sample per second and worker on the paper scenario, so it
+flies only the first `receding_samples` samples of each wind class's batch, the very winds every
+other strategy meets there. Per-sample metrics are those of `tracking.sample_metrics`:
+`jaxscp.metrics.flight_metrics` of the flown node states, ramps and sub-step path, plus
+
+    solver_flagged  bool, some node's re-solve did not end with status ok
+                    ('virtual_control', 'max_iterations' or 'solver_failed')
+    flagged_nodes   number of such nodes
+    failed_node     the first such node, -1 if none
+
+A re-solve that returns no plan keeps flying the previous plan; one that returns an unconverged
+plan flies it (`RecedingScp`). Flagged samples stay in every statistic. With a hard terminal
+and a fixed final force the last two re-solves (one or two intervals left, the first force fixed
+too) can meet x_final only with virtual control once the wind has moved the vehicle: on the
+paper scenario nearly every sample is flagged there; the manifest counts every node status.
+No adversarial search (no gradient through the cvxpy solves): the adversarial columns stay NaN.
+
+Results do not depend on the executor: every flight starts from fresh solver state (cvxpy keeps
+the last Clarabel solver per problem and updates it in place, which changes the last digits of
+the next solve), so a flight is a function of its wind alone, whichever process flew it after
+whichever other flights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from collections.abc import Callable, Mapping
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxscp.closed_loop import Flight, fly
+from jaxscp.config import Scenario, ScpConfig
+from jaxscp.executor import Executor
+from jaxscp.metrics import flight_metrics
+from jaxscp.scp import ScpEngine
+from jaxscp.simulate import SubstepMaps, substep_maps
+from jaxscp.strategies.replanning import RecedingScp
+from jaxscp.trajectory import Trajectory
+
+RECEDING_STRATEGIES = ("receding_scp",)
+TASK_SAMPLES = 8  # flights per executor task: amortises pickling, keeps the workers balanced
+
+_memo = threading.local()  # per worker thread: cvxpy problems are not thread-safe
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RecedingTask:
+    """Flights for one executor task: winds (c, N, P, 3) held over P parts of each interval."""
+
+    scenario: Scenario
+    scp: ScpConfig
+    nominal: Trajectory
+    winds: np.ndarray
+    n_substeps: int
+    keep_paths: int = 0  # return the positions along the first `keep_paths` flights
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TaskResult:
+    """Per-sample metrics (c,) of a task's flights, their node statuses (c, N) and the
+    positions along the first flights (keep, N S + 1, 3)."""
+
+    metrics: dict[str, np.ndarray]
+    statuses: np.ndarray
+    paths: np.ndarray
+
+
+def engine_for(scenario: Scenario, scp: ScpConfig) -> ScpEngine:
+    """This thread's engine for (scenario, scp), built once: its cvxpy problems are reused."""
+    engines = _memo.__dict__.setdefault("engines", {})
+    key = (scenario, scp)
+    if key not in engines:
+        engines[key] = ScpEngine(scenario, scp)
+    return engines[key]
+
+
+def _maps_for(scenario: Scenario, n_substeps: int) -> SubstepMaps:
+    maps = _memo.__dict__.setdefault("maps", {})
+    if (scenario, n_substeps) not in maps:
+        maps[(scenario, n_substeps)] = substep_maps(scenario, n_substeps)
+    return maps[(scenario, n_substeps)]
+
+
+def fly_receding(
+    engine: ScpEngine, nominal: Trajectory, wind: np.ndarray, maps: SubstepMaps
+) -> Flight:
+    """One `RecedingScp` flight through wind (N, S, 3), from fresh solver state."""
+    engine.reset_solver_state()
+    return fly(RecedingScp(engine=engine, nominal=nominal), engine.scenario, wind, maps)
+
+
+@partial(jax.jit, static_argnames=("dt",))
+def _metrics(x, u_start, u_end, path, centers, radii, x_final, dt: float):
+    return jax.vmap(flight_metrics, in_axes=(0, 0, 0, 0, None, None, None, None))(
+        x, u_start, u_end, path, centers, radii, x_final, dt
+    )
+
+
+def sample_metrics(
+    scenario: Scenario, flights: list[Flight]
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per-sample metrics (n,) of flights, with the keys of `tracking.sample_metrics`, and
+    their node statuses (n, N)."""
+    x = np.stack([f.x for f in flights])
+    u_start = np.stack([f.u_start for f in flights])
+    u_end = np.stack([f.u_end for f in flights])
+    path = np.stack([f.path[:, :3] for f in flights])
+    m = _metrics(
+        jnp.asarray(x, dtype=jnp.float64),
+        jnp.asarray(u_start, dtype=jnp.float64),
+        jnp.asarray(u_end, dtype=jnp.float64),
+        jnp.asarray(path, dtype=jnp.float64),
+        jnp.asarray(scenario.centers, dtype=jnp.float64),
+        jnp.asarray(scenario.radii, dtype=jnp.float64),
+        jnp.asarray(scenario.x_final, dtype=jnp.float64),
+        float(scenario.dt),
+    )
+    out = {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
+    n = len(flights)
+    statuses = np.array([f.statuses for f in flights], dtype=str).reshape(n, -1)
+    flagged = statuses != "ok"
+    out["saturated"] = np.array([f.saturated for f in flights])
+    out["ratio_max"] = np.zeros(n)
+    out["ratio_peak_node"] = np.zeros(n, np.int32)
+    out["ratio_max_after_start"] = np.zeros(n)
+    out["solver_flagged"] = flagged.any(axis=1)
+    out["flagged_nodes"] = flagged.sum(axis=1)
+    out["failed_node"] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
+    return out, statuses
+
+
+def fly_task(task: RecedingTask) -> TaskResult:
+    """The executor's worker function: the task's flights and their metrics (in float64)."""
+    jax.config.update("jax_enable_x64", True)
+    engine = engine_for(task.scenario, task.scp)
+    maps = _maps_for(task.scenario, task.n_substeps)
+    winds = np.asarray(task.winds, dtype=np.float64)
+    P = winds.shape[2]
+    if task.n_substeps % P:
+        raise ValueError(f"wind pieces per interval ({P}) must divide n_substeps")
+    winds = np.repeat(winds, task.n_substeps // P, axis=2)  # as tracking.expand_wind
+    flights = [fly_receding(engine, task.nominal, w, maps) for w in winds]
+    metrics, statuses = sample_metrics(task.scenario, flights)
+    paths = np.stack([f.path[:, :3] for f in flights[: task.keep_paths]] or [np.zeros((0, 3))])
+    return TaskResult(metrics=metrics, statuses=statuses, paths=paths[: task.keep_paths])
+
+
+def evaluate(
+    executor: Executor,
+    scenario: Scenario,
+    scp: ScpConfig,
+    nominal: Trajectory,
+    winds: Mapping[str, np.ndarray],
+    n_substeps: int,
+    keep_paths: int = 0,
+    on_sample: Callable[[int], None] | None = None,
+) -> tuple[dict[str, dict[str, np.ndarray]], np.ndarray, dict[str, int]]:
+    """Fly `receding_scp` through the winds (n, N, P, 3) of every wind class on `executor`, in
+    tasks of at most TASK_SAMPLES flights. Returns per class the per-sample metrics (n,), the
+    positions along the first `keep_paths` flights of the first class, and the count of every
+    node status over all flights ('ok', 'virtual_control', ...). `on_sample(count)` reports
+    finished flights."""
+    nominal = Trajectory(x=np.asarray(nominal.x), u=np.asarray(nominal.u), t=np.asarray(nominal.t))
+    tasks, owners = [], []
+    for c, (wind_class, w) in enumerate(winds.items()):
+        w = np.asarray(w, dtype=np.float64)
+        for start in range(0, len(w), TASK_SAMPLES):
+            keep = min(keep_paths, len(w)) - start if c == 0 else 0
+            task = RecedingTask(
+                scenario=scenario,
+                scp=scp,
+                nominal=nominal,
+                winds=w[start : start + TASK_SAMPLES],
+                n_substeps=n_substeps,
+                keep_paths=int(np.clip(keep, 0, TASK_SAMPLES)),
+            )
+            tasks.append(task)
+            owners.append(wind_class)
+
+    def done(result: TaskResult) -> None:
+        if on_sample is not None:
+            on_sample(len(result.metrics["fuel"]))
+
+    results = executor.map(fly_task, tasks, on_result=done)
+    metrics: dict[str, dict[str, np.ndarray]] = {}
+    for wind_class in winds:
+        parts = [r.metrics for r, o in zip(results, owners) if o == wind_class]
+        metrics[wind_class] = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    kinds, n = np.unique(
+        [s.split(" ")[0] for r in results for s in r.statuses.ravel()], return_counts=True
+    )
+    counts = {str(k): int(c) for k, c in zip(kinds, n)}
+    paths = [r.paths for r in results if len(r.paths)]  # only the first class's keep any
+    kept = np.concatenate(paths)[:keep_paths] if paths else np.zeros((0, 0, 3))
+    return metrics, kept, counts

@@ -1,0 +1,97 @@
+"""Executors: task order, where tasks run, errors, and a scheduler that cannot be reached."""
+
+import os
+import socket
+import time
+
+import pytest
+
+from jaxscp.config import ConfigError
+from jaxscp.executor import (
+    DaskExecutor,
+    LocalExecutor,
+    check_address,
+    cpu_count,
+    open_executor,
+)
+
+
+def square_late(t: int) -> tuple[int, int]:
+    """t squared and the worker's process id, the early tasks finishing last."""
+    time.sleep(0.05 * (4 - t))
+    return t * t, os.getpid()
+
+
+def fail_on_two(t: int) -> int:
+    if t == 2:
+        raise ValueError("task 2 fails")
+    return t
+
+
+def closed_port() -> int:
+    """A local TCP port with nothing listening on it."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as c:
+        yield c
+
+
+def test_local_pool_keeps_task_order_and_runs_elsewhere():
+    seen = []
+    with LocalExecutor(2) as ex:
+        out = ex.map(square_late, range(5), on_result=seen.append)
+    assert [r for r, _ in out] == [0, 1, 4, 9, 16]
+    assert seen == out
+    assert all(pid != os.getpid() for _, pid in out)
+
+
+def test_one_worker_runs_in_this_process():
+    with LocalExecutor(1) as ex:
+        out = ex.map(square_late, [3, 1])
+    assert out == [(9, os.getpid()), (1, os.getpid())]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failing_task_raises_its_error(workers):
+    with LocalExecutor(workers) as ex, pytest.raises(ValueError, match="task 2 fails"):
+        ex.map(fail_on_two, range(4))
+
+
+def test_dask_executor_keeps_task_order(cluster):
+    with DaskExecutor(cluster.scheduler_address) as ex:
+        assert ex.n_workers == 2
+        out = ex.map(square_late, range(5))
+    assert [r for r, _ in out] == [0, 1, 4, 9, 16]
+    assert os.getpid() not in {pid for _, pid in out}
+
+
+def test_unreachable_scheduler_is_a_one_line_error_within_the_timeout():
+    address = f"tcp://127.0.0.1:{closed_port()}"
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError, match="cannot connect") as err:
+        DaskExecutor(address, timeout=1.0)
+    assert time.perf_counter() - t0 < 10.0
+    assert str(err.value).startswith(f"scheduler {address}: cannot connect (")
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("address", ["localhost:8786", "tcp://", "tcp://host:1/x", "", "tcp://a b"])
+def test_bad_addresses(address):
+    with pytest.raises(ConfigError, match="scheduler: expected a scheduler address"):
+        check_address(address)
+
+
+def test_open_executor_picks_the_pool():
+    ex = open_executor("", 0)
+    assert isinstance(ex, LocalExecutor) and ex.n_workers == cpu_count()
+    assert open_executor("", 3).n_workers == 3
+    with pytest.raises(ConfigError, match="workers: must be >= 1"):
+        LocalExecutor(0)

@@ -1,0 +1,271 @@
+"""receding_scp in the Monte Carlo section: flights through the executor against
+`closed_loop.fly(RecedingScp(...))` in this process, the same table from every executor (an
+in-process loop, a local pool, a dask LocalCluster), the solver columns, and the settings'
+errors. A 6-interval version of the paper scenario keeps the cvxpy flights fast."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from jaxscp.closed_loop import fly
+from jaxscp.config import ConfigError, from_mapping
+from jaxscp.executor import DaskExecutor, LocalExecutor
+from jaxscp.montecarlo import receding, section, tracking
+from jaxscp.montecarlo.stats import SUMMARY_COLUMNS
+from jaxscp.scp import ScpEngine
+from jaxscp.simulate import substep_maps
+from jaxscp.strategies.replanning import RecedingScp
+from jaxscp.study import RunOptions, StudyContext, nominal_segment
+from jaxscp.wind import WIND_CLASSES, sample_wind
+
+S = 5
+N_REC = 3  # receding samples per class
+METRICS = (
+    "fuel",
+    "fuel_integral",
+    "node_violation",
+    "min_clearance_node",
+    "min_clearance_path",
+    "terminal_error",
+    "max_thrust",
+)
+
+
+@pytest.fixture(scope="module")
+def small(paper):
+    """The paper study on 6 intervals of 4/3 s (the same 8 s flight), and its nominal."""
+    scenario = dataclasses.replace(paper.scenario, n_intervals=6, dt=8.0 / 6)
+    study = dataclasses.replace(paper, scenario=scenario, sections={})
+    result = ScpEngine(scenario, paper.scp).solve(nominal_segment(scenario))
+    assert result.converged, result.message
+    return study, result.trajectory
+
+
+@pytest.fixture(scope="module")
+def pool():
+    """A local pool of two spawned workers, kept warm (engines built) across the tests here."""
+    with LocalExecutor(2) as ex:
+        yield ex
+
+
+@pytest.fixture(scope="module")
+def dask_executor():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        with DaskExecutor(cluster.scheduler_address) as ex:
+            yield ex
+
+
+def mc_config(**kw):
+    base = dict(
+        strategies=["lqr", "receding_scp"],
+        wind_classes=["constant", "bang_bang"],
+        samples=8,
+        receding_samples=N_REC,
+        w_max=1.0,
+        wind_axes="y",
+        n_substeps=S,
+        chunk_size=8,
+        adversarial_starts=0,
+        figure_samples=0,
+        workers=1,
+    )
+    base.update(kw)
+    return from_mapping(section.MonteCarloConfig, base, "montecarlo")
+
+
+def run_section(small, out, cfg, executor=None):
+    study, nominal = small
+    out.mkdir(parents=True, exist_ok=True)
+    section.validate(cfg, study.scenario)
+    ctx = StudyContext(
+        study=study,
+        nominal=nominal,
+        nominal_result=None,
+        engine=None,
+        out_dir=out,
+        options=RunOptions(progress=False, samples_csv=True),
+        resources={} if executor is None else {"montecarlo": executor},
+    )
+    entry = section.run(ctx, cfg)
+    return entry, pd.read_csv(out / "summary.csv"), pd.read_csv(out / "samples.csv")
+
+
+def winds(cfg, scenario, wind_class, n):
+    """The winds (n, N, P, 3) the section's samples 0..n-1 of `wind_class` meet."""
+    key = jax.random.fold_in(jax.random.key(cfg.seed), WIND_CLASSES.index(wind_class))
+    return np.asarray(sample_wind(key, jnp.arange(n), wind_class, cfg.wind_spec(scenario)))
+
+
+def reference_flights(small, wind, n_substeps):
+    """`RecedingScp` flown in this process by `closed_loop.fly`, a fresh engine per flight."""
+    study, nominal = small
+    expanded = np.asarray(tracking.expand_wind(jnp.asarray(wind), n_substeps))
+    maps = substep_maps(study.scenario, n_substeps)
+    return [
+        fly(
+            RecedingScp(engine=ScpEngine(study.scenario, study.scp), nominal=nominal),
+            study.scenario,
+            w,
+            maps,
+        )
+        for w in expanded
+    ]
+
+
+def row(frame, strategy, wind_class):
+    (i,) = np.flatnonzero((frame["strategy"] == strategy) & (frame["wind_class"] == wind_class))
+    return frame.iloc[i]
+
+
+def test_pool_flights_equal_in_process_flights(small, pool):
+    study, nominal = small
+    cfg = mc_config()
+    w = {c: winds(cfg, study.scenario, c, N_REC) for c in ("constant", "bang_bang")}
+    counted = []
+    metrics, paths, statuses = receding.evaluate(
+        pool, study.scenario, study.scp, nominal, w, S, 2, counted.append
+    )
+    assert sum(counted) == 2 * N_REC
+    assert sum(statuses.values()) == 2 * N_REC * study.scenario.n_intervals
+    kinds = []
+    for c, wind in w.items():
+        flights = reference_flights(small, wind, S)
+        ref, _ = receding.sample_metrics(study.scenario, flights)
+        assert list(metrics[c]) == list(ref)
+        for k, v in ref.items():  # bit for bit: the same flights, whichever process flew them
+            np.testing.assert_array_equal(metrics[c][k], v, err_msg=f"{c} {k}")
+        for i, f in enumerate(flights):
+            plain = f.metrics(study.scenario).to_dict()  # the unbatched metrics
+            for k in METRICS:
+                assert metrics[c][k][i] == pytest.approx(plain[k], rel=1e-12, abs=1e-12), k
+            assert bool(metrics[c]["collided"][i]) == plain["collided"]
+            bad = [k for k, s in enumerate(f.statuses) if s != "ok"]
+            assert metrics[c]["flagged_nodes"][i] == len(bad)
+            assert metrics[c]["failed_node"][i] == (bad[0] if bad else -1)
+            assert metrics[c]["solver_flagged"][i] == bool(bad)
+            assert metrics[c]["saturated"][i] == f.saturated
+            kinds += [s.split(" ")[0] for s in f.statuses]
+        if c == "constant":  # the positions along the first two flights of the first class
+            np.testing.assert_array_equal(paths, np.stack([f.path[:, :3] for f in flights[:2]]))
+    assert statuses == {k: kinds.count(k) for k in sorted(set(kinds))}
+    assert len({float(v) for m in metrics.values() for v in m["fuel"]}) == 2 * N_REC
+
+
+def test_a_flight_does_not_depend_on_the_flights_before_it(small):
+    study, nominal = small
+    cfg = mc_config()
+    wind = np.asarray(
+        tracking.expand_wind(jnp.asarray(winds(cfg, study.scenario, "bang_bang", 3)), S)
+    )
+    maps = substep_maps(study.scenario, S)
+    fresh = receding.fly_receding(ScpEngine(study.scenario, study.scp), nominal, wind[2], maps)
+    used = ScpEngine(study.scenario, study.scp)
+    for w in wind:
+        last = receding.fly_receding(used, nominal, w, maps)
+    np.testing.assert_array_equal(last.path, fresh.path)
+    np.testing.assert_array_equal(last.u_start, fresh.u_start)
+    assert last.statuses == fresh.statuses
+
+
+def test_every_executor_gives_the_same_table(small, pool, dask_executor, tmp_path):
+    cfg = mc_config(strategies=["receding_scp"], receding_samples=10, samples=10)
+    files = {}
+    for name, ex in (("in_process", None), ("pool", pool), ("dask", dask_executor)):
+        entry, _, samples = run_section(small, tmp_path / name, cfg, ex)
+        assert entry["receding"]["executor"] == (
+            "in-process (1 worker)" if ex is None else ex.description
+        )
+        files[name] = [(tmp_path / name / f).read_bytes() for f in ("summary.csv", "samples.csv")]
+    assert files["pool"] == files["in_process"]
+    assert files["dask"] == files["in_process"]
+    assert len(samples) == 20 and samples["fuel"].nunique() >= 10  # two tasks per class
+
+
+def test_section_rows_and_solver_columns(small, tmp_path):
+    study, nominal = small
+    cfg = mc_config(strategies=["receding_scp"], figure_samples=2)
+    entry, summary, samples = run_section(small, tmp_path, cfg)
+    assert tuple(summary.columns) == (*SUMMARY_COLUMNS, *tracking.FLAG_COLUMNS)
+    assert list(summary["strategy"]) == ["receding_scp"] * 2
+    for wind_class in cfg.wind_classes:
+        r = row(summary, "receding_scp", wind_class)
+        got = samples[
+            (samples["strategy"] == "receding_scp") & (samples["wind_class"] == wind_class)
+        ]
+        assert r["n"] == N_REC == len(got)
+        assert np.isnan(r["adversarial_min_clearance"])
+        assert r["solver_flagged"] == int(got["solver_flagged"].sum())
+        assert r["solver_flagged_nodes"] == int(got["flagged_nodes"].sum())
+        assert r["collisions"] == int(got["collided"].sum())
+        assert r["fuel_mean"] == pytest.approx(np.mean(got["fuel"]), rel=1e-5)  # %.6g
+        # the very winds samples 0..N_REC-1 of the class meet, flown in this process
+        flights = reference_flights(small, winds(cfg, study.scenario, wind_class, N_REC), S)
+        for i, f in enumerate(flights):
+            ref = f.metrics(study.scenario).to_dict()
+            for k in METRICS:  # samples.csv: 9 significant digits
+                assert got[k].iloc[i] == pytest.approx(ref[k], rel=1e-8, abs=1e-8), k
+            bad = [k for k, s in enumerate(f.statuses) if s != "ok"]
+            assert int(got["flagged_nodes"].iloc[i]) == len(bad)
+    receding_entry = entry["receding"]
+    assert receding_entry["samples_per_class"] == N_REC
+    assert receding_entry["closed_loop_samples"] == 2 * N_REC
+    assert sum(receding_entry["node_statuses"].values()) == 2 * N_REC * 6
+    assert receding_entry["solver_flagged"] == {
+        c: int(row(summary, "receding_scp", c)["solver_flagged"]) for c in cfg.wind_classes
+    }
+    assert entry["rollouts"] == 0  # no linear strategy
+    assert (tmp_path / "figures" / "flights_receding_scp.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    "change,message",
+    [
+        (dict(receding_samples=0), "montecarlo.receding_samples: must be >= 1"),
+        (dict(receding_samples=9), r"montecarlo.receding_samples: must be <= samples \(8\)"),
+        (dict(workers=-1), "montecarlo.workers: must be >= 0"),
+        (dict(workers=1.5), "montecarlo.workers: expected an integer"),
+        (dict(scheduler="localhost:8786"), "montecarlo.scheduler: expected a scheduler address"),
+        (dict(scheduler=8786), "montecarlo.scheduler: expected a string"),
+        (dict(strategies=["receding_mpc"]), "unknown strategy 'receding_mpc'"),
+    ],
+)
+def test_bad_settings(change, message):
+    with pytest.raises(ConfigError, match=message) as err:
+        mc_config(**change)
+    assert "\n" not in str(err.value)
+
+
+def test_settings_that_are_fine():
+    # without receding_scp, receding_samples is not held against samples
+    mc_config(strategies=["lqr"], receding_samples=5000)
+    assert mc_config(scheduler="tcp://10.0.0.2:8786").scheduler == "tcp://10.0.0.2:8786"
+    assert section.MonteCarloConfig().workers == 0  # one process per core
+    with pytest.raises(ConfigError, match="--scheduler: expected a scheduler address"):
+        RunOptions(scheduler="10.0.0.2")
+
+
+def test_bench_rows(small, pool):
+    from jaxscp.bench import receding_bench_rows
+
+    study, nominal = small
+    w = winds(mc_config(), study.scenario, "bang_bang", 4)
+    rows = receding_bench_rows(study.scenario, study.scp, nominal, w, S, {"pool_rate": pool}, 2)
+    by_name = {r[0]: r for r in rows}
+    assert set(by_name) == {
+        "pool_rate",
+        "cvxpy_one_at_a_time_receding_samples_per_s",
+        "max_abs_diff_receding_scp_min_clearance",
+    }
+    name, value, unit, baseline, baseline_value, ratio = by_name["pool_rate"]
+    assert unit == "samples/s" and baseline == "cvxpy_one_at_a_time"
+    assert value > 0 and baseline_value > 0
+    assert ratio == pytest.approx(value / baseline_value, rel=1e-12)
+    assert by_name["cvxpy_one_at_a_time_receding_samples_per_s"][1] == baseline_value
+    assert by_name["max_abs_diff_receding_scp_min_clearance"][1] == 0.0  # the same flights
