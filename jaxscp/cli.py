@@ -28,6 +28,11 @@ def _parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="measure throughput into results/bench/bench.csv")
     bench.add_argument("--results", type=Path, default=RESULTS)
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
+    report = sub.add_parser(
+        "report", help="rewrite a document's marked tables from the result CSVs"
+    )
+    report.add_argument("document", type=Path, nargs="?", default=Path("README.md"))
+    report.add_argument("--results", type=Path, default=RESULTS)
     return parser
 
 
@@ -57,6 +62,16 @@ def _compilation_cache(jax) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    if args.command == "report":  # reads CSVs only: no JAX set-up needed
+        from jaxscp.report import refresh
+
+        try:
+            done = refresh(args.document, args.results)
+        except (OSError, ValueError) as err:
+            print(f"jaxscp: error: {err}", file=sys.stderr)
+            return 2
+        print(f"updated {', '.join(done) or 'no tables'} in {args.document}")
+        return 0
     _one_host_device_per_core()
     import jax
 

@@ -213,6 +213,7 @@ print("sharded ok")
 """
 
 
+@pytest.mark.slow
 def test_sample_axis_sharded_over_two_host_devices():
     import os
     import subprocess

@@ -381,3 +381,22 @@ def test_compilation_cache_folder(monkeypatch, env, expected):
     fake = _Jax()
     cli._compilation_cache(fake)
     assert fake.config.values.get("jax_compilation_cache_dir") == expected
+
+
+def test_report_rewrites_the_tables_and_fails_cleanly(tmp_path, capsys):
+    import pandas as pd
+
+    from jaxscp.cli import main
+
+    (tmp_path / "bench").mkdir()
+    pd.DataFrame(
+        [dict(name="x_per_s", value=2.0, unit="1/s", baseline="y", baseline_value=1.0, ratio=2.0)]
+    ).to_csv(tmp_path / "bench" / "bench.csv", index=False)
+    doc = tmp_path / "doc.md"
+    doc.write_text("<!-- BENCH_TABLE -->\n<!-- /BENCH_TABLE -->\n")
+    assert main(["report", str(doc), "--results", str(tmp_path)]) == 0
+    assert "| x_per_s | 2 | 1/s | y | 1 | 2 |" in doc.read_text()
+    doc.write_text("<!-- MC_TABLE -->\n<!-- /MC_TABLE -->\n")  # no montecarlo/summary.csv
+    assert main(["report", str(doc), "--results", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("jaxscp: error: MC_TABLE:") and "\n" not in err

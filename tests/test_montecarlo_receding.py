@@ -124,6 +124,7 @@ def row(frame, strategy, wind_class):
     return frame.iloc[i]
 
 
+@pytest.mark.slow  # the executor table test below also compares the pool with in-process
 def test_pool_flights_equal_in_process_flights(small, pool):
     study, nominal = small
     cfg = mc_config()
