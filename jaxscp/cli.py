@@ -62,6 +62,7 @@ def _compilation_cache(jax) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    logging.getLogger("distributed").setLevel(logging.WARNING)  # its connection chatter
     if args.command == "report":  # reads CSVs only: no JAX set-up needed
         from jaxscp.report import refresh
 

@@ -32,3 +32,18 @@ def nominal(paper):
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+def run_on_two_host_devices(script: str) -> str:
+    """Run a Python script in a fresh process that sees two XLA host devices; its stdout."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    root = Path(__file__).parent.parent
+    out = subprocess.run(
+        [sys.executable, "-c", script], env=env, cwd=root, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout

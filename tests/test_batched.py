@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import run_on_two_host_devices
 
 from jaxscp.batched import qp
 from jaxscp.batched.bench import cvxpy_tracking, planar_winds, tracking_bench_rows
@@ -215,15 +216,4 @@ print("sharded ok")
 
 @pytest.mark.slow
 def test_sample_axis_sharded_over_two_host_devices():
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    root = Path(__file__).parent.parent
-    out = subprocess.run(
-        [sys.executable, "-c", SHARDED], env=env, cwd=root, capture_output=True, text=True
-    )
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "sharded ok" in out.stdout
+    assert "sharded ok" in run_on_two_host_devices(SHARDED)
