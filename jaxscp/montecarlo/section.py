@@ -559,27 +559,15 @@ def _figures(
             hits = per_class[wind_class][name]["collided"][: len(paths)]
             nom = np.asarray(ctx.nominal.x)
             _flights_figure(plt, plotting, scenario, cfg, name, paths, hits, nom, None, folder)
-        for name, (ref, policy, with_ratio) in flights.items():
-            m, rec = rollout.fly_batch(
-                plant, ref, policy, wind, jnp.zeros((n, 6), dtype), with_ratio, record=True
-            )
-            paths = _paths(ref, rec["states"])
-            pw = None
-            if name in worst:
-                w = worst[name]["penetration"]
-                _, rec_w = rollout.fly_batch(
-                    plant,
-                    ref,
-                    policy,
-                    jnp.asarray(w.wind)[None],
-                    jnp.asarray(w.eta0)[None],
-                    with_ratio,
-                    record=True,
-                )
-                pw = _paths(ref, rec_w["states"])[0]
+        for name, (ref, policy, _) in flights.items():
+            w = worst.get(name, {}).get("penetration")
+            extra = (w.wind, w.eta0) if w is not None else None
+            m, states = _record(plant, ref, policy, wind, jnp.zeros((n, 6), dtype), extra)
+            paths = _paths(ref, states)
             nom = np.asarray(ref.x_nom)
-            hits = np.asarray(m.collided)
-            _flights_figure(plt, plotting, scenario, cfg, name, paths, hits, nom, pw, folder)
+            hits = np.asarray(m.collided)[:n]
+            pw = paths[n] if w is not None else None
+            _flights_figure(plt, plotting, scenario, cfg, name, paths[:n], hits, nom, pw, folder)
 
     cols = min(4, len(cfg.wind_classes))
     rows = -(-len(cfg.wind_classes) // cols)
@@ -605,25 +593,17 @@ def _figures(
             jax.random.fold_in(key, 3000), jnp.arange(n), jnp.linalg.inv(q0), ref.c[0], 1.0
         )
         fig, ax = plt.subplots(figsize=(8, 4))
+        w = worst.get("funnel", {}).get("ratio")
+        extra = (w.wind, w.eta0) if w is not None else None
         for wc in cfg.wind_classes[:3]:
             ck = jax.random.fold_in(key, WIND_CLASSES.index(wc))
             wind = sample_wind(ck, jnp.arange(n), wc, spec, ref.x_nom.dtype)
-            _, rec = rollout.fly_batch(plant, ref, policy, wind, eta, True, record=True)
-            r = _node_ratios(ref, eta, rec["states"])
-            ax.plot(np.arange(r.shape[1]), r.T, lw=0.5, alpha=0.5)
-        if "ratio" in worst.get("funnel", {}):
-            w = worst["funnel"]["ratio"]
-            _, rec = rollout.fly_batch(
-                plant,
-                ref,
-                policy,
-                jnp.asarray(w.wind)[None],
-                jnp.asarray(w.eta0)[None],
-                True,
-                record=True,
-            )
-            r = _node_ratios(ref, jnp.asarray(w.eta0)[None], rec["states"])
-            ax.plot(np.arange(r.shape[1]), r[0], "k", lw=1.8, label="adversarial worst")
+            _, states = _record(plant, ref, policy, wind, eta, extra)
+            eta_all = jnp.concatenate([eta, jnp.asarray(w.eta0)[None]]) if w is not None else eta
+            r = _node_ratios(ref, eta_all, states[: len(eta_all)])
+            ax.plot(np.arange(r.shape[1]), r[:n].T, lw=0.5, alpha=0.5)
+        if w is not None:
+            ax.plot(np.arange(r.shape[1]), r[n], "k", lw=1.8, label="adversarial worst")
             ax.legend(fontsize=8)
         ax.axhline(1.0, color="tab:red", lw=1.2)
         ax.set_xlabel("node k")
@@ -652,6 +632,20 @@ def _flights_figure(plt, plotting, scenario, cfg, name, paths, hits, nom, worst,
     fig.tight_layout()
     fig.savefig(folder / f"flights_{name}.png", dpi=120)
     plt.close(fig)
+
+
+def _record(plant, ref, policy, wind, eta0, extra=None):
+    """Metrics and recorded sub-step states of figure flights: winds (n, N, P, 3) from eta0
+    (n, 6), plus one more flight `extra` = (wind (N, S, 3), eta0 (6,)) (the adversarial worst;
+    without one, the first flight again). Winds go to sub-step resolution (exact: a wind held
+    over an interval is held over its sub-steps), so every figure shares one compiled shape."""
+    S = plant.n_substeps
+    wind = jnp.repeat(wind, S // wind.shape[2], axis=2)
+    w1, e1 = (wind[0], eta0[0]) if extra is None else (jnp.asarray(extra[0]), extra[1])
+    wind = jnp.concatenate([wind, jnp.asarray(w1, wind.dtype)[None]])
+    eta0 = jnp.concatenate([eta0, jnp.asarray(e1, eta0.dtype)[None]])
+    m, rec = rollout.fly_batch(plant, ref, policy, wind, eta0, True, record=True)
+    return m, rec["states"]
 
 
 def _paths(ref, states) -> np.ndarray:
