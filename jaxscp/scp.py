@@ -12,7 +12,6 @@ import pandas as pd
 
 from jaxscp.config import Scenario, ScpConfig
 from jaxscp.dynamics import NU, NX, foh_map, intra_interval_maps
-from jaxscp.metrics import fuel
 from jaxscp.trajectory import Trajectory
 
 ACCEPTED_STATUSES = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
@@ -400,7 +399,7 @@ class ScpEngine:
                 ScpIteration(
                     iteration=i,
                     cost=float(sub.problem.value),
-                    fuel=float(fuel(new.u[:-1])),
+                    fuel=float(np.sum(np.linalg.norm(new.u[:-1], axis=1))),  # numpy: no compile
                     step=step,
                     virtual_control=virtual,
                     status=status,
