@@ -47,3 +47,20 @@ def run_on_two_host_devices(script: str) -> str:
     )
     assert out.returncode == 0, out.stderr[-2000:]
     return out.stdout
+
+
+def section_context(study, nominal, out, resources=None, **options):
+    """A StudyContext for calling a section's `run` directly, writing into `out`: no engine,
+    no progress bars, `options` for the rest of RunOptions."""
+    from jaxscp.study import RunOptions, StudyContext
+
+    out.mkdir(parents=True, exist_ok=True)
+    return StudyContext(
+        study=study,
+        nominal=nominal,
+        nominal_result=None,
+        engine=None,
+        out_dir=out,
+        options=RunOptions(progress=False, **options),
+        resources=resources or {},
+    )

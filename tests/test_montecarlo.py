@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import run_on_two_host_devices
+from conftest import run_on_two_host_devices, section_context
 
 from jaxscp.config import ConfigError, from_mapping
 from jaxscp.dynamics import foh_map, zoh_map
@@ -303,25 +303,11 @@ def mc_config(**kw):
     return from_mapping(section.MonteCarloConfig, base, "montecarlo")
 
 
-def make_ctx(paper, nominal, tmp_path, **options):
-    from jaxscp.study import RunOptions, StudyContext
-
-    tmp_path.mkdir(parents=True, exist_ok=True)
-    return StudyContext(
-        study=paper,
-        nominal=nominal,
-        nominal_result=None,
-        engine=None,
-        out_dir=tmp_path,
-        options=RunOptions(progress=False, **options),
-    )
-
-
 def test_section_same_seed_bit_identical(paper, nominal, tmp_path):
     cfg = mc_config()
     entries = []
     for name in ("a", "b"):
-        ctx = make_ctx(paper, nominal, tmp_path / name, samples_csv=True)
+        ctx = section_context(paper, nominal, tmp_path / name, samples_csv=True)
         entries.append(section.run(ctx, cfg))
     a, b = (tmp_path / n / "summary.csv" for n in ("a", "b"))
     assert a.read_bytes() == b.read_bytes()
@@ -337,7 +323,7 @@ def test_section_same_seed_bit_identical(paper, nominal, tmp_path):
     assert set(frame["n"]) == {300}
     assert entries[0]["rollouts"] == 1200
     # a different seed gives a different table
-    ctx = make_ctx(paper, nominal, tmp_path / "c")
+    ctx = section_context(paper, nominal, tmp_path / "c")
     section.run(ctx, dataclasses.replace(cfg, seed=1))
     assert (tmp_path / "c" / "summary.csv").read_bytes() != a.read_bytes()
     assert not (tmp_path / "c" / "samples.csv").exists()
@@ -363,7 +349,7 @@ def test_section_funnel_file(paper, nominal, tmp_path):
         figure_samples=3,
     )
     section.validate(cfg, paper.scenario)
-    ctx = make_ctx(paper, nominal, tmp_path / "out")
+    ctx = section_context(paper, nominal, tmp_path / "out")
     section.run(ctx, cfg)
     frame = pd.read_csv(tmp_path / "out" / "summary.csv")
     assert list(frame["strategy"]) == ["lqr", "funnel", "funnel_check"]
@@ -412,7 +398,7 @@ def test_funnel_file_must_match_scenario(paper, nominal, tmp_path):
         section.validate(mc_config(funnel_file=str(tmp_path / "f.npz")), paper.scenario)
     with pytest.raises(ConfigError, match="cannot read"):
         section.validate(mc_config(funnel_file=str(tmp_path / "none.npz")), paper.scenario)
-    ctx = make_ctx(paper, nominal, tmp_path / "out")
+    ctx = section_context(paper, nominal, tmp_path / "out")
     with pytest.raises(ConfigError, match="'funnel' needs"):
         section.run(ctx, mc_config(strategies=["funnel"]))
 

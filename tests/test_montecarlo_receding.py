@@ -5,11 +5,11 @@ errors. A 6-interval version of the paper scenario keeps the cvxpy flights fast.
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import section_context
 
 from jaxscp.closed_loop import fly
 from jaxscp.config import ConfigError, from_mapping
@@ -19,8 +19,8 @@ from jaxscp.montecarlo.stats import SUMMARY_COLUMNS
 from jaxscp.scp import ScpEngine
 from jaxscp.simulate import substep_maps
 from jaxscp.strategies.replanning import RecedingScp
-from jaxscp.study import RunOptions, StudyContext, nominal_segment
-from jaxscp.wind import WIND_CLASSES, sample_wind
+from jaxscp.study import RunOptions, nominal_segment
+from jaxscp.wind import sample_wind
 
 S = 5
 N_REC = 3  # receding samples per class
@@ -82,24 +82,16 @@ def mc_config(**kw):
 
 def run_section(small, out, cfg, executor=None):
     study, nominal = small
-    out.mkdir(parents=True, exist_ok=True)
     section.validate(cfg, study.scenario)
-    ctx = StudyContext(
-        study=study,
-        nominal=nominal,
-        nominal_result=None,
-        engine=None,
-        out_dir=out,
-        options=RunOptions(progress=False, samples_csv=True),
-        resources={} if executor is None else {"montecarlo": executor},
-    )
+    resources = None if executor is None else {"montecarlo": executor}
+    ctx = section_context(study, nominal, out, resources, samples_csv=True)
     entry = section.run(ctx, cfg)
     return entry, pd.read_csv(out / "summary.csv"), pd.read_csv(out / "samples.csv")
 
 
 def winds(cfg, scenario, wind_class, n):
     """The winds (n, N, P, 3) the section's samples 0..n-1 of `wind_class` meet."""
-    key = jax.random.fold_in(jax.random.key(cfg.seed), WIND_CLASSES.index(wind_class))
+    key = section.class_key(cfg, wind_class)
     return np.asarray(sample_wind(key, jnp.arange(n), wind_class, cfg.wind_spec(scenario)))
 
 

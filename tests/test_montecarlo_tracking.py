@@ -2,11 +2,11 @@
 rows against `closed_loop.fly(TrackingScp(...))` (cvxpy + Clarabel), the solver-flag columns,
 and the settings' errors."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import section_context
 
 from jaxscp.closed_loop import fly
 from jaxscp.config import ConfigError, from_mapping
@@ -15,7 +15,7 @@ from jaxscp.montecarlo.stats import SUMMARY_COLUMNS
 from jaxscp.scp import ScpEngine
 from jaxscp.simulate import substep_maps
 from jaxscp.strategies.replanning import TrackingScp
-from jaxscp.wind import WIND_CLASSES, sample_wind
+from jaxscp.wind import sample_wind
 
 S = 10
 N_TRACK = 3  # tracking samples per class: one compiled shape for every test here
@@ -50,19 +50,8 @@ def mc_config(**kw):
 
 
 def run_section(paper, nominal, out, cfg):
-    from jaxscp.study import RunOptions, StudyContext
-
-    out.mkdir(parents=True, exist_ok=True)
     section.validate(cfg, paper.scenario)
-    ctx = StudyContext(
-        study=paper,
-        nominal=nominal,
-        nominal_result=None,
-        engine=None,
-        out_dir=out,
-        options=RunOptions(progress=False, samples_csv=True),
-    )
-    entry = section.run(ctx, cfg)
+    entry = section.run(section_context(paper, nominal, out, samples_csv=True), cfg)
     return entry, pd.read_csv(out / "summary.csv"), pd.read_csv(out / "samples.csv")
 
 
@@ -79,7 +68,7 @@ def cvxpy_flight(engine, nominal, wind, horizon, margin):
 
 def winds(cfg, scenario, wind_class, n):
     """The winds (n, N, S, 3) the section's samples 0..n-1 of `wind_class` meet."""
-    key = jax.random.fold_in(jax.random.key(cfg.seed), WIND_CLASSES.index(wind_class))
+    key = section.class_key(cfg, wind_class)
     w = sample_wind(key, jnp.arange(n), wind_class, cfg.wind_spec(scenario))
     return np.asarray(tracking.expand_wind(w, S))
 

@@ -157,6 +157,12 @@ class MonteCarloConfig:
 CONFIG = MonteCarloConfig
 
 
+def class_key(cfg: MonteCarloConfig, wind_class: str) -> jax.Array:
+    """The key of a wind class's samples: sample i is drawn from fold_in(class_key, i), so every
+    strategy (and every run with the same seed) meets the same winds."""
+    return jax.random.fold_in(jax.random.key(cfg.seed), WIND_CLASSES.index(wind_class))
+
+
 def validate(cfg: MonteCarloConfig, scenario: Scenario) -> None:
     """Cross-checks against the scenario before any work."""
     if cfg.funnel_file is not None:
@@ -251,11 +257,11 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     timings["sampled_s"] = timings["tracking_s"] = 0.0
 
     for wind_class in cfg.wind_classes:
-        class_key = jax.random.fold_in(key, WIND_CLASSES.index(wind_class))
+        wind_key = class_key(cfg, wind_class)
         captured: list[np.ndarray] = []  # the first n_capture winds of this class's batch
 
-        def batch(idx, class_key=class_key, wind_class=wind_class, captured=captured):
-            wind = sample_wind(class_key, jnp.asarray(idx), wind_class, spec, dtype)
+        def batch(idx, wind_key=wind_key, wind_class=wind_class, captured=captured):
+            wind = sample_wind(wind_key, jnp.asarray(idx), wind_class, spec, dtype)
             take = int(np.sum(np.asarray(idx) < n_capture))
             if take:
                 captured.append(np.asarray(wind[:take], dtype=np.float64))
@@ -382,12 +388,12 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
         ref, policy, _ = flights["funnel"]
         q0 = jnp.asarray(funnel.Q[0], dtype)
         for wind_class in cfg.wind_classes:
-            class_key = jax.random.fold_in(key, WIND_CLASSES.index(wind_class))
+            wind_key = class_key(cfg, wind_class)
             eta_key = jax.random.fold_in(key, 1000 + WIND_CLASSES.index(wind_class))
 
-            def batch(idx, class_key=class_key, eta_key=eta_key, wind_class=wind_class):
+            def batch(idx, wind_key=wind_key, eta_key=eta_key, wind_class=wind_class):
                 idx = jnp.asarray(idx)
-                wind = sample_wind(class_key, idx, wind_class, check_spec, dtype)
+                wind = sample_wind(wind_key, idx, wind_class, check_spec, dtype)
                 eta = rollout.boundary_deviations(
                     eta_key, idx, q0, float(funnel.c[0]), cfg.boundary_fraction
                 )
@@ -552,9 +558,9 @@ def _figures(
     wind_class = cfg.wind_classes[0]
     if n:
         idx = jnp.arange(n)
-        class_key = jax.random.fold_in(key, WIND_CLASSES.index(wind_class))
+        wind_key = class_key(cfg, wind_class)
         dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
-        wind = sample_wind(class_key, idx, wind_class, spec, dtype)
+        wind = sample_wind(wind_key, idx, wind_class, spec, dtype)
         for name, paths in (tracking_paths or {}).items():
             hits = per_class[wind_class][name]["collided"][: len(paths)]
             nom = np.asarray(ctx.nominal.x)
@@ -596,8 +602,7 @@ def _figures(
         w = worst.get("funnel", {}).get("ratio")
         extra = (w.wind, w.eta0) if w is not None else None
         for wc in cfg.wind_classes[:3]:
-            ck = jax.random.fold_in(key, WIND_CLASSES.index(wc))
-            wind = sample_wind(ck, jnp.arange(n), wc, spec, ref.x_nom.dtype)
+            wind = sample_wind(class_key(cfg, wc), jnp.arange(n), wc, spec, ref.x_nom.dtype)
             _, states = _record(plant, ref, policy, wind, eta, extra)
             eta_all = jnp.concatenate([eta, jnp.asarray(w.eta0)[None]]) if w is not None else eta
             r = _node_ratios(ref, eta_all, states[: len(eta_all)])
