@@ -533,40 +533,53 @@ def _polish_step(
     sig = settings.sigma
     r = data.A @ x + c
     v = r + y / data.rho
-    dyn, fuel, trust, box, obs = _blocks(data, r)
     v_dyn, _, v_trust, v_box, v_obs = _blocks(data, v)
     y_dyn, _, y_trust, y_box, _ = _blocks(data, y)
-    # dyn: zero where the soft threshold zeroes it, else the l1 slope
-    eq = jnp.abs(v_dyn) * data.rho[: data.n_dyn] <= data.w_virtual
-    eq = eq | dyn_equal
-    g_dyn = jnp.where(eq, y_dyn + sig * dyn, data.w_virtual * jnp.sign(v_dyn))
-    h_dyn = jnp.where(eq, sig, 0.0)
-    # box: at the bound it leaves, else free
+    # The active set, from the pair: dyn rows held at zero where the soft threshold zeroes
+    # them (else the l1 slope), box rows at the bound they leave, obstacle rows on the
+    # quadratic hinge where below b, trust rows on the face of the l1 ball the projection
+    # lands on.
+    eq = (jnp.abs(v_dyn) * data.rho[: data.n_dyn] <= data.w_virtual) | dyn_equal
     target = jnp.clip(v_box, data.lo, data.hi)
     at = target != v_box
-    g_box = jnp.where(at, y_box + sig * (box - target), 0.0)
-    h_box = jnp.where(at, sig, 0.0)
-    # obstacles: the quadratic hinge where the row is below b
     below = v_obs < data.obs_b
-    g_obs = jnp.where(below, -2.0 * data.w_slack * (data.obs_b - obs), 0.0)
-    h_obs = jnp.where(below, 2.0 * data.w_slack, 0.0)
-    # trust: on the face of the l1 ball its projection lands on
     vt = v_trust.reshape(-1, 3)
     face = jnp.sign(project_l1_ball(vt, data.trust_radius))
     on = jnp.sum(jnp.abs(vt), axis=1) > data.trust_radius
     mu = jnp.sum(face * y_trust.reshape(-1, 3), axis=1) / jnp.maximum(jnp.sum(face**2, axis=1), 1.0)
-    excess = jnp.sum(face * trust.reshape(-1, 3), axis=1) - data.trust_radius
-    g_trust = jnp.where(on, mu + sig * excess, 0.0)[:, None] * face
-    # fuel: the norm's gradient and Hessian
-    f = fuel.reshape(-1, NU)
+
+    def model_gradient(r: jax.Array) -> jax.Array:
+        """The gradient of the active-set model of g at row values r: the duals there."""
+        dyn, fuel, trust, box, obs = _blocks(data, r)
+        f = fuel.reshape(-1, NU)
+        excess = jnp.sum(face * trust.reshape(-1, 3), axis=1) - data.trust_radius
+        return jnp.concatenate(
+            [
+                jnp.where(eq, y_dyn + sig * dyn, data.w_virtual * jnp.sign(v_dyn)),
+                (
+                    data.w_fuel * f / jnp.maximum(jnp.linalg.norm(f, axis=1, keepdims=True), 1e-300)
+                ).ravel(),
+                (jnp.where(on, mu + sig * excess, 0.0)[:, None] * face).ravel(),
+                jnp.where(at, y_box + sig * (box - target), 0.0),
+                jnp.where(below, -2.0 * data.w_slack * (data.obs_b - obs), 0.0),
+            ]
+        )
+
+    # The model's Hessian: sigma on held rows, the hinge's curvature, the fuel norm's.
+    f = _blocks(data, r)[1].reshape(-1, NU)
     fn = jnp.maximum(jnp.linalg.norm(f, axis=1, keepdims=True), 1e-300)
     u_hat = f / fn
-    g_fuel = data.w_fuel * u_hat
     h_fuel = data.w_fuel * (jnp.eye(NU) - u_hat[:, :, None] * u_hat[:, None, :]) / fn[:, :, None]
-
     zeros = jnp.zeros(data.n_fuel + data.n_trust)
-    h = jnp.concatenate([h_dyn, zeros, h_box, h_obs])
-    grad_rows = jnp.concatenate([g_dyn, g_fuel.ravel(), g_trust.ravel(), g_box, g_obs])
+    h = jnp.concatenate(
+        [
+            jnp.where(eq, sig, 0.0),
+            zeros,
+            jnp.where(at, sig, 0.0),
+            jnp.where(below, 2.0 * data.w_slack, 0.0),
+        ]
+    )
+    grad_rows = model_gradient(r)
     n = x.shape[-1]
     M = jnp.diag(data.P) + (h @ data.outer).reshape(n, n)
     i1, i2 = data.n_dyn, data.n_dyn + data.n_fuel
@@ -578,37 +591,30 @@ def _polish_step(
     grad = data.P * x + data.q + data.A.T @ grad_rows
     x_new = x - _unrolled_cholesky_solve(M, grad)
 
-    # Duals at the new point, from the same models.
-    r = data.A @ x_new + c
-    dyn, fuel, trust, box, obs = _blocks(data, r)
-    f = fuel.reshape(-1, NU)
-    excess = jnp.sum(face * trust.reshape(-1, 3), axis=1) - data.trust_radius
-    y_new = jnp.concatenate(
-        [
-            jnp.where(eq, y_dyn + sig * dyn, data.w_virtual * jnp.sign(v_dyn)),
-            (
-                data.w_fuel * f / jnp.maximum(jnp.linalg.norm(f, axis=1, keepdims=True), 1e-300)
-            ).ravel(),
-            (jnp.where(on, mu + sig * excess, 0.0)[:, None] * face).ravel(),
-            jnp.where(at, y_box + sig * (box - target), 0.0),
-            jnp.where(below, -2.0 * data.w_slack * (data.obs_b - obs), 0.0),
-        ]
-    )
-    return x_new, y_new
+    return x_new, model_gradient(data.A @ x_new + c)  # the duals at the new point
+
+
+def _residual_parts(
+    data: QpData, x: jax.Array, c: jax.Array, y: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Primal and dual max-norm residuals of (x, y) and the scales of their relative
+    tolerances: y is a subgradient of g at Ax + c iff Ax + c = prox(Ax + c + y / rho)."""
+    r = data.A @ x + c
+    prim = jnp.max(jnp.abs(r - prox(data, r + y / data.rho)))
+    Px, Aty = data.P * x, data.A.T @ y
+    dual = jnp.max(jnp.abs(Px + data.q + Aty))
+    scale_p = jnp.maximum(jnp.max(jnp.abs(r)), 1.0)
+    scale_d = jnp.maximum(jnp.max(jnp.abs(jnp.concatenate([Px, Aty, data.q]))), 1.0)
+    return prim, dual, scale_p, scale_d
 
 
 def residuals(
     data: QpData, x: jax.Array, c: jax.Array, y: jax.Array, settings: AdmmSettings
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(primal, dual) max-norm optimality residuals of a pair (x, y) and whether both are
-    within tolerance: y is a subgradient of g at Ax + c iff Ax + c = prox(Ax + c + y / rho)."""
-    r = data.A @ x + c
-    prim = jnp.max(jnp.abs(r - prox(data, r + y / data.rho)))
-    Px, Aty = data.P * x, data.A.T @ y
-    dual = jnp.max(jnp.abs(Px + data.q + Aty))
+    within tolerance."""
+    prim, dual, scale_p, scale_d = _residual_parts(data, x, c, y)
     s = settings
-    scale_p = jnp.maximum(jnp.max(jnp.abs(r)), 1.0)
-    scale_d = jnp.maximum(jnp.max(jnp.abs(jnp.concatenate([Px, Aty, data.q]))), 1.0)
     ok = (prim <= s.eps_abs + s.eps_rel * scale_p) & (dual <= s.eps_abs + s.eps_rel * scale_d)
     return prim, dual, ok
 
@@ -618,13 +624,8 @@ def _score(
 ) -> jax.Array:
     """The combined residual: max of primal and dual residual over their tolerances (<= 1:
     converged); +inf where not finite."""
+    prim, dual, scale_p, scale_d = _residual_parts(data, x, c, y)
     s = settings
-    r = data.A @ x + c
-    prim = jnp.max(jnp.abs(r - prox(data, r + y / data.rho)))
-    Px, Aty = data.P * x, data.A.T @ y
-    dual = jnp.max(jnp.abs(Px + data.q + Aty))
-    scale_p = jnp.maximum(jnp.max(jnp.abs(r)), 1.0)
-    scale_d = jnp.maximum(jnp.max(jnp.abs(jnp.concatenate([Px, Aty, data.q]))), 1.0)
     score = jnp.maximum(
         prim / (s.eps_abs + s.eps_rel * scale_p), dual / (s.eps_abs + s.eps_rel * scale_d)
     )

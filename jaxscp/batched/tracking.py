@@ -166,6 +166,17 @@ def fly_tracking(
     )
 
 
+def _padded(x0: jax.Array, wind: jax.Array, multiple: int) -> tuple[jax.Array, jax.Array]:
+    """Initial states (n', 6) and winds (n', ...) padded by repeating the last sample to n', the
+    next multiple of `multiple`."""
+    n = wind.shape[0]
+    pad = -n % multiple
+    x_all = jnp.broadcast_to(jnp.asarray(x0, dtype=float), (n, 6))
+    x_all = jnp.concatenate([x_all, jnp.broadcast_to(x_all[-1:], (pad, 6))])
+    w_all = jnp.concatenate([wind, jnp.broadcast_to(wind[-1:], (pad, *wind.shape[1:]))])
+    return x_all, w_all
+
+
 def fly_chunked(
     problems: QpData,
     nominal_u: jax.Array,
@@ -178,11 +189,8 @@ def fly_chunked(
     stay in cache); the batch is padded to whole chunks and cut back."""
     n = wind.shape[0]
     size = min(settings.chunk, n)
-    n_chunks = -(-n // size)
-    pad = n_chunks * size - n
-    x_all = jnp.broadcast_to(jnp.asarray(x0, dtype=float), (n, 6))
-    x_all = jnp.concatenate([x_all, jnp.broadcast_to(x_all[-1:], (pad, 6))])
-    w_all = jnp.concatenate([wind, jnp.broadcast_to(wind[-1:], (pad, *wind.shape[1:]))])
+    x_all, w_all = _padded(x0, wind, size)
+    n_chunks = w_all.shape[0] // size
 
     def one(chunk):
         x_c, w_c = chunk
@@ -209,13 +217,10 @@ def fly_sharded(
     host device per core on CPU: see the CLI), every device flying its share in chunks; the
     batch is padded to a multiple of the device count and cut back."""
     devices = jax.devices()
-    n, d = wind.shape[0], len(devices)
-    x_all = jnp.broadcast_to(jnp.asarray(x0, dtype=float), (n, 6))
-    if d == 1:
-        return fly_chunked(problems, nominal_u, x_all, wind, maps, settings)
-    pad = -n % d
-    x_all = jnp.concatenate([x_all, jnp.broadcast_to(x_all[-1:], (pad, 6))])
-    w_all = jnp.concatenate([wind, jnp.broadcast_to(wind[-1:], (pad, *wind.shape[1:]))])
+    if len(devices) == 1:
+        return fly_chunked(problems, nominal_u, x0, wind, maps, settings)
+    n = wind.shape[0]
+    x_all, w_all = _padded(x0, wind, len(devices))
     mesh = jax.sharding.Mesh(np.array(devices), ("samples",))
     spec, shared = jax.sharding.PartitionSpec("samples"), jax.sharding.PartitionSpec()
 
