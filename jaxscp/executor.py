@@ -7,7 +7,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Protocol
 
@@ -49,6 +49,16 @@ class Executor(Protocol):
     def __exit__(self, *exc: object) -> None: ...
 
 
+def _collect(results: Iterable[Any], on_result: Callable | None) -> list[Any]:
+    """The results in order, `on_result(result)` called as each arrives."""
+    out = []
+    for result in results:
+        out.append(result)
+        if on_result is not None:
+            on_result(result)
+    return out
+
+
 class LocalExecutor:
     """A pool of `workers` processes started with `spawn` (JAX is not fork-safe); one worker
     runs the tasks in this process. Workers start at the first `map`."""
@@ -66,27 +76,18 @@ class LocalExecutor:
         self, fn: Callable[[Any], Any], tasks: Sequence[Any], on_result: Callable | None = None
     ) -> list[Any]:
         """`fn(task)` for every task, in task order; `on_result(result)` as each arrives."""
-        out = []
         if self.n_workers == 1:
-            for task in tasks:
-                out.append(fn(task))
-                if on_result is not None:
-                    on_result(out[-1])
-            return out
+            return _collect((fn(task) for task in tasks), on_result)
         if self._pool is None:
             self._pool = ProcessPoolExecutor(
                 max_workers=self.n_workers, mp_context=multiprocessing.get_context("spawn")
             )
         futures = [self._pool.submit(fn, task) for task in tasks]
         try:
-            for future in futures:
-                out.append(future.result())
-                if on_result is not None:
-                    on_result(out[-1])
+            return _collect((future.result() for future in futures), on_result)
         finally:
             for future in futures:
                 future.cancel()
-        return out
 
     def close(self) -> None:
         if self._pool is not None:
@@ -124,15 +125,10 @@ class DaskExecutor:
     ) -> list[Any]:
         """`fn(task)` for every task on the cluster, in task order; `on_result` as above."""
         futures = self._client.map(fn, list(tasks), pure=False)
-        out = []
         try:
-            for future in futures:
-                out.append(future.result())
-                if on_result is not None:
-                    on_result(out[-1])
+            return _collect((future.result() for future in futures), on_result)
         finally:
             self._client.cancel(futures)
-        return out
 
     def close(self) -> None:
         self._client.close()
