@@ -119,16 +119,60 @@ def test_zero_wind_reproduces_nominal(setup, nominal):
     assert not bool(m_ol.saturated[0])
 
 
-def test_vmap_equals_single_sample(setup):
-    sc = setup["scenario"]
+@pytest.mark.parametrize("wind_class", ["piecewise_interval", "piecewise_substep"])
+def test_vmap_equals_single_sample(setup, wind_class):
+    """The samples-last batch kernel, `jax.vmap(fly)` and one flight at a time agree."""
+    sc, plant, ref, pol = setup["scenario"], setup["plant"], setup["ref"], setup["lqr"]
     spec = WindSpec(w_max=1.0, axes=(0, 1), n_intervals=sc.n_intervals, n_substeps=S, dt=sc.dt)
-    wind = sample_wind(jax.random.key(1), jnp.arange(6), "piecewise_substep", spec)
+    wind = sample_wind(jax.random.key(1), jnp.arange(6), wind_class, spec)
     eta = 0.1 * jax.random.normal(jax.random.key(2), (6, 6))
-    batch = rollout.fly_batch(setup["plant"], setup["ref"], setup["lqr"], wind, eta).to_numpy()
+    batch = rollout.fly_batch(plant, ref, pol, wind, eta).to_numpy()
+    vmapped = jax.jit(jax.vmap(rollout.fly, in_axes=(None, None, None, 0, 0)))
+    mapped = vmapped(plant, ref, pol, wind, eta).to_numpy()
     for i in range(6):
-        one = _fly(setup["plant"], setup["ref"], setup["lqr"], wind[i], eta[i]).to_numpy()
+        one = _fly(plant, ref, pol, wind[i], eta[i]).to_numpy()
         for k, v in one.items():
             np.testing.assert_allclose(batch[k][i], v, rtol=1e-13, atol=1e-13, err_msg=k)
+            np.testing.assert_allclose(mapped[k][i], v, rtol=1e-13, atol=1e-13, err_msg=k)
+
+
+def test_clearance_gradient_is_that_of_the_path_minimum(setup):
+    """The one-pass sub-step minimum differentiates like jnp.min over the recorded path."""
+    sc, plant, ref, pol = setup["scenario"], setup["plant"], setup["ref"], setup["lqr"]
+    spec = WindSpec(w_max=1.0, axes=(1,), n_intervals=sc.n_intervals, n_substeps=S, dt=sc.dt)
+    wind = sample_wind(jax.random.key(7), jnp.arange(1), "piecewise_substep", spec)[0]
+    eta = jnp.array([0.2, -0.1, 0.0, 0.1, 0.3, 0.0])
+    centers, radii = jnp.asarray(sc.centers), jnp.asarray(sc.radii)
+
+    def from_metrics(w):
+        return rollout.fly(plant, ref, pol, w, eta).min_clearance_path
+
+    def from_path(w):
+        _, rec = rollout.fly(plant, ref, pol, w, eta, record=True)
+        p = jnp.concatenate(
+            [ref.x_nom[0, :3][None] + eta[:3], rec["states"][..., :3].reshape(-1, 3)]
+        )
+        return jnp.min(jnp.linalg.norm(p[:, None] - centers, axis=-1) - radii)
+
+    assert float(from_metrics(wind)) == pytest.approx(float(from_path(wind)), abs=1e-12)
+    g, g_ref = jax.grad(from_metrics)(wind), jax.grad(from_path)(wind)
+    assert float(jnp.max(jnp.abs(g_ref))) > 1e-3  # the minimum moves with the wind
+    np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-12)
+
+
+def test_obstacles_are_compiled_in_but_not_stale(setup):
+    """Obstacles are static: shrinking every radius by d recompiles and raises every
+    clearance by exactly d."""
+    sc, plant, ref, pol = setup["scenario"], setup["plant"], setup["ref"], setup["lqr"]
+    spec = WindSpec(w_max=1.0, axes=(1,), n_intervals=sc.n_intervals, n_substeps=S, dt=sc.dt)
+    wind = sample_wind(jax.random.key(8), jnp.arange(5), "telegraph", spec)
+    eta = jnp.zeros((5, 6))
+    small = dataclasses.replace(ref, radii=tuple(r - 0.25 for r in ref.radii))
+    a = rollout.fly_batch(plant, ref, pol, wind, eta)
+    b = rollout.fly_batch(plant, small, pol, wind, eta)
+    for k in ("min_clearance_path", "min_clearance_node"):
+        np.testing.assert_allclose(getattr(b, k), getattr(a, k) + 0.25, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(b.fuel, a.fuel)
 
 
 def test_figure_flights_share_one_shape_and_keep_the_physics(setup):
@@ -224,7 +268,7 @@ def test_float32_selectable(setup, paper, nominal):
     m64 = rollout.fly_batch(setup["plant"], setup["ref"], setup["lqr"], wind, jnp.zeros((8, 6)))
     src = rollout.PolicySource(scenario=sc, lqr_gains=setup["K"])
     m32 = rollout.fly_batch(
-        rollout.make_plant(sc, S, jnp.float32),
+        rollout.make_plant(sc, S),
         rollout.reference(sc, nominal.x, nominal.u, jnp.float32),
         rollout.POLICIES["lqr"](src, jnp.float32),
         wind.astype(jnp.float32),

@@ -1,20 +1,28 @@
-"""Vmapped rollouts: `jax.vmap` over samples of a `lax.scan` over nodes (sub-steps unrolled).
+"""Batched rollouts: a `lax.scan` over nodes, the sub-steps in closed form, over many samples.
 
 The physics is that of `jaxscp.simulate`: in interval k the force ramps from u_start_k to
 u_end_k (saturated), S sub-steps of h = dt / S with the wind held over each, each propagated
 with the exact FOH sub-step map. The point mass is a double integrator per axis, so the
 sub-step map is a handful of scalars per axis (`Plant`); the kernel is written with scalar
-components, which XLA turns into one fused loop over the batch.
+components, which XLA turns into fused loops over the samples.
+
+`fly` takes any trailing sample axes (none for one flight; `jax.vmap(fly)` works and is what
+the adversarial search differentiates). `fly_batch` puts the sample axis last rather than
+vmapping, so that it is the innermost, contiguous axis of every kernel: each kernel is then one
+vectorised loop over samples, the sub-step minimum of the path distances is one reduction for
+all spheres, and the plant and obstacles enter as compiled-in constants. Against a vmap with
+traced constants this is about 1.6x the rollouts per second (`jaxscp bench`).
 
 A policy gives the correction added to the nominal ramp from the deviation eta_k = x_k - x_nom_k
 observed at node k. Policies are pytrees with `node_inputs()` (arrays with a leading node axis,
 scanned) and `correction(inputs_k, eta) -> (du_start, du_end)` on scalar components; new
-vmappable strategies register a builder in `POLICIES`.
+batchable strategies register a builder in `POLICIES`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from collections.abc import Callable, Iterator, Mapping
@@ -34,29 +42,35 @@ log = logging.getLogger("jaxscp")
 Scalars = tuple[jax.Array, ...]
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class Plant:
     """One sub-step of the exact FOH map, per axis: p+ = p + pv v + pm ua + pp ub + zp + pw w,
-    v+ = v + vm ua + vp ub + zv + vw w; and the actuator limits."""
+    v+ = v + vm ua + vp ub + zv + vw w; and the actuator limits. Plain numbers, so a jitted
+    flight compiles them in as constants (on traced coefficients it runs about 1.8x slower)."""
 
-    pv: jax.Array  # s
-    pm: jax.Array  # s^2 / kg
-    pp: jax.Array
-    vm: jax.Array  # s / kg
-    vp: jax.Array
-    pw: jax.Array  # wind into position
-    vw: jax.Array  # wind into velocity
-    zp: jax.Array  # (3,), m, gravity
-    zv: jax.Array  # (3,), m/s
-    u_min: jax.Array  # (3,), N
-    u_max: jax.Array  # (3,), N
-    thrust_max: float = dataclasses.field(metadata=dict(static=True))  # N, inf if none
-    n_substeps: int = dataclasses.field(metadata=dict(static=True))
-    dt: float = dataclasses.field(metadata=dict(static=True))  # s
+    pv: float  # s
+    pm: float  # s^2 / kg
+    pp: float
+    vm: float  # s / kg
+    vp: float
+    pw: float  # wind into position
+    vw: float  # wind into velocity
+    zp: tuple[float, float, float]  # m, gravity
+    zv: tuple[float, float, float]  # m/s
+    u_min: tuple[float, float, float]  # N
+    u_max: tuple[float, float, float]  # N
+    thrust_max: float  # N, inf if none
+    n_substeps: int
+    dt: float  # s
 
 
-def make_plant(scenario: Scenario, n_substeps: int, dtype: Any = jnp.float64) -> Plant:
+# A pytree without leaves: every field is static, so jit specialises on the plant.
+jax.tree_util.register_dataclass(
+    Plant, data_fields=[], meta_fields=[f.name for f in dataclasses.fields(Plant)]
+)
+
+
+def make_plant(scenario: Scenario, n_substeps: int) -> Plant:
     """The scalar sub-step map of `simulate.substep_maps`, checked to have the point-mass form."""
     m = substep_maps(scenario, n_substeps)
     A, Bm, Bp, E, z = (np.asarray(a) for a in (m.A, m.B_minus, m.B_plus, m.E, m.z))
@@ -72,19 +86,22 @@ def make_plant(scenario: Scenario, n_substeps: int, dtype: Any = jnp.float64) ->
     for got, want in expected:
         if not np.allclose(got, want, rtol=0, atol=1e-14):
             raise ValueError("the sub-step map is not a per-axis double integrator")
-    c = partial(jnp.asarray, dtype=dtype)
+
+    def vec(a):
+        return tuple(float(x) for x in a)
+
     return Plant(
-        pv=c(pv),
-        pm=c(pm),
-        pp=c(pp),
-        vm=c(vm),
-        vp=c(vp),
-        pw=c(pw),
-        vw=c(vw),
-        zp=c(z[:3]),
-        zv=c(z[3:]),
-        u_min=c(scenario.u_min),
-        u_max=c(scenario.u_max),
+        pv=float(pv),
+        pm=float(pm),
+        pp=float(pp),
+        vm=float(vm),
+        vp=float(vp),
+        pw=float(pw),
+        vw=float(vw),
+        zp=vec(z[:3]),
+        zv=vec(z[3:]),
+        u_min=vec(scenario.u_min),
+        u_max=vec(scenario.u_max),
         thrust_max=math.inf if scenario.thrust_max is None else float(scenario.thrust_max),
         n_substeps=n_substeps,
         dt=scenario.dt,
@@ -94,15 +111,18 @@ def make_plant(scenario: Scenario, n_substeps: int, dtype: Any = jnp.float64) ->
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Reference:
-    """What a flight is measured against: the nominal it tracks, goal, obstacles, funnel."""
+    """What a flight is measured against: the nominal it tracks, goal, obstacles, funnel.
+    The obstacles are plain numbers, compiled in as constants like the plant."""
 
     x_nom: jax.Array  # (K, 6)
     u_nom: jax.Array  # (K, 3), N
     x_final: jax.Array  # (6,)
-    centers: jax.Array  # (J, 3), m
-    radii: jax.Array  # (J,), m
     q_inv: jax.Array  # (K, 6, 6), funnel shape inverse Q_k^-1 (zeros without a funnel)
     c: jax.Array  # (K,), funnel levels
+    centers: tuple[tuple[float, float, float], ...] = dataclasses.field(
+        metadata=dict(static=True)
+    )  # (J, 3), m
+    radii: tuple[float, ...] = dataclasses.field(metadata=dict(static=True))  # (J,), m
 
 
 class Policy(Protocol):
@@ -162,8 +182,7 @@ def _saturate(u: Scalars, plant: Plant) -> tuple[Scalars, jax.Array]:
 
 
 def _dist2(p: Scalars, ref: Reference) -> list[jax.Array]:
-    J = ref.radii.shape[0]
-    return [sum((p[i] - ref.centers[j, i]) ** 2 for i in range(3)) for j in range(J)]
+    return [sum((p[i] - c[i]) ** 2 for i in range(3)) for c in ref.centers]
 
 
 def _ratio(q_inv: jax.Array, c: jax.Array, eta: Scalars) -> jax.Array:
@@ -172,11 +191,29 @@ def _ratio(q_inv: jax.Array, c: jax.Array, eta: Scalars) -> jax.Array:
     return c * (diag + 2.0 * off)
 
 
-def _norm3(u: Scalars) -> jax.Array:
-    return jnp.sqrt(u[0] ** 2 + u[1] ** 2 + u[2] ** 2)
+@jax.custom_jvp
+def _min_over_substeps(arrays: tuple[jax.Array, ...]) -> tuple[jax.Array, ...]:
+    """Per array (S, *b) its minimum over the leading axis, as one reduction: the operands'
+    shared inputs (the sub-step positions) are computed once for all of them. Differentiated
+    like `jnp.min`."""
+    return jax.lax.reduce(
+        arrays,
+        tuple(jnp.array(jnp.inf, a.dtype) for a in arrays),
+        lambda a, b: tuple(jnp.minimum(x, y) for x, y in zip(a, b)),
+        (0,),
+    )
 
 
-def _coefficients(plant: Plant, pieces: int, dtype: Any) -> dict[str, dict[str, jax.Array]]:
+@_min_over_substeps.defjvp
+def _min_over_substeps_jvp(primals, tangents):
+    (arrays,), (dots,) = primals, tangents
+    mins = _min_over_substeps(arrays)
+    return mins, tuple(
+        jax.jvp(partial(jnp.min, axis=0), (a,), (t,))[1] for a, t in zip(arrays, dots)
+    )
+
+
+def _coefficients(plant: Plant, pieces: int) -> dict[str, dict[str, np.ndarray]]:
     """Closed form of the sub-step recursion over one interval: the position and velocity at
     the end of sub-step j (j = 1..S) as x0 + t v0 + a us + b du + z + M w, per axis, for a
     ramp us -> us + du and a wind held over `pieces` equal parts of the interval."""
@@ -192,36 +229,45 @@ def _coefficients(plant: Plant, pieces: int, dtype: Any) -> dict[str, dict[str, 
     dp_us = plant.pm + plant.pp
     dp_du = (plant.pm * i + plant.pp * (i + 1)) / S
     group = np.kron(np.eye(pieces), np.ones((S // pieces, 1)))  # (S, pieces)
+    zp, zv = np.asarray(plant.zp), np.asarray(plant.zv)
 
     def rows(a):
-        return jnp.sum(mask * a, axis=-1)
+        return np.sum(mask * a, axis=-1)
 
     p = dict(
-        x=jnp.ones(S),
+        x=np.ones(S),
         v=plant.pv * j[:, 0],
         us=rows(dp_us + lag * dv_us),
         du=rows(dp_du + lag * dv_du),
-        z=rows(plant.zp[:, None, None] + lag * plant.zv[:, None, None]).T,  # (S, 3)
+        z=rows(zp[:, None, None] + lag * zv[:, None, None]).T,  # (S, 3)
         w=(mask * (plant.pw + lag * plant.vw)) @ group,  # (S, pieces)
     )
     v = dict(
-        x=jnp.zeros(S),
-        v=jnp.ones(S),
+        x=np.zeros(S),
+        v=np.ones(S),
         us=rows(dv_us + 0 * lag),
         du=rows(dv_du + 0 * lag),
-        z=(mask.sum(axis=1)[None, :] * plant.zv[:, None]).T,
+        z=(mask.sum(axis=1)[None, :] * zv[:, None]).T,
         w=(mask * plant.vw) @ group,
     )
-    v_end = {k: a[-1:] for k, a in v.items()}
-    return jax.tree.map(lambda a: jnp.asarray(a, dtype), dict(p=p, v=v, v_end=v_end))
+    return dict(
+        p=p, v=v, p_end={k: a[-1:] for k, a in p.items()}, v_end={k: a[-1:] for k, a in v.items()}
+    )
 
 
-def _affine(c, x0, v0, us, du, w, i):
-    """One axis of the closed form: vectors over the sub-steps (or the last one)."""
-    out = c["x"] * x0 + c["v"] * v0 + c["us"] * us + c["du"] * du + c["z"][:, i]
+def _closed_form(c, x0, v0, us, du, w, i):
+    """One axis of the closed form at the sub-step ends (S, *b) (or the last one): constant
+    coefficients (S,) times per-sample values b."""
+    b = x0.ndim
+
+    def col(a):
+        return jnp.asarray(a, x0.dtype).reshape(a.shape[:1] + (1,) * b)
+
+    out = col(c["x"]) * x0 + col(c["v"]) * v0 + col(c["us"]) * us + col(c["du"]) * du
+    out = out + col(c["z"][:, i])
     if w.shape[0] == 1:
-        return out + c["w"][:, 0] * w[0]
-    return out + c["w"] @ w  # a (sub-steps x pieces) product: a matmul over the batch
+        return out + col(c["w"][:, 0]) * w[0]
+    return out + jnp.tensordot(jnp.asarray(c["w"], x0.dtype), w, axes=1)  # (S, pieces) @ w
 
 
 def fly(
@@ -233,27 +279,29 @@ def fly(
     with_ratio: bool = False,
     record: bool = False,
 ) -> SampleMetrics | tuple[SampleMetrics, dict[str, jax.Array]]:
-    """One flight: wind (N, P, 3) held over P equal parts of each interval (P divides S),
-    initial deviation eta0 (6,). With `record`, also the states
-    at every sub-step end (N, S, 6) and the saturated ramps u_start, u_end (N, 3)."""
-    J = ref.radii.shape[0]
-    b = ()  # one sample: scalar carries
-    co = _coefficients(plant, wind.shape[1], wind.dtype)
+    """Flights with trailing sample axes b (none for one flight): wind (N, P, 3, *b) held over
+    P equal parts of each interval (P divides S), initial deviations eta0 (6, *b). With
+    `record`, also the states at every sub-step end (N, S, 6, *b) and the saturated ramps
+    u_start, u_end (N, 3, *b). Metrics have shape b."""
+    J = len(ref.radii)
+    b = eta0.shape[1:]
+    dtype = wind.dtype
+    co = _coefficients(plant, wind.shape[1])
     x0 = tuple(ref.x_nom[0, i] + eta0[i] for i in range(6))
-    zero = jnp.zeros(b, wind.dtype)
+    zero = jnp.zeros(b, dtype)
     d0 = _dist2(x0[:3], ref)
     carry0 = dict(
         x=x0,
-        path_d2=tuple(jnp.full(plant.n_substeps, d, wind.dtype) for d in d0),  # per sub-step
+        path_d2=tuple(d0),
         node_d2=tuple(d0),
         node_violation=zero,
         fuel=zero,
         fuel_integral=zero,
         max_thrust=zero,
         saturated=jnp.zeros(b, bool),
-        ratio_max=jnp.full(b, -jnp.inf, wind.dtype) if with_ratio else zero,
+        ratio_max=jnp.full(b, -jnp.inf, dtype) if with_ratio else zero,
         ratio_peak_node=jnp.zeros(b, jnp.int32),
-        ratio_later=jnp.full(b, -jnp.inf, wind.dtype) if with_ratio else zero,
+        ratio_later=jnp.full(b, -jnp.inf, dtype) if with_ratio else zero,
     )
 
     def node_step(carry, xs):
@@ -291,19 +339,24 @@ def fly(
         out["fuel"] = carry["fuel"] + norm_start
         out["fuel_integral"] = carry["fuel_integral"] + plant.dt * gl
         out["max_thrust"] = jnp.maximum(carry["max_thrust"], jnp.maximum(norm_start, norm_end))
-        x0 = x
-        p = [_affine(co["p"], x0[i], x0[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
-        d2 = _dist2(p, ref)
-        # running minimum per sub-step index: elementwise, reduced once after the flight
-        out["path_d2"] = tuple(jnp.minimum(a, b) for a, b in zip(carry["path_d2"], d2))
+        # The sub-step positions read the node's state and ramp from memory; fused into them,
+        # the feedback would be recomputed at every sub-step.
+        x, us, du = jax.lax.optimization_barrier((x, us, du))
+        p = [_closed_form(co["p"], x[i], x[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
+        if J:
+            mins = _min_over_substeps(tuple(_dist2(p, ref)))
+            out["path_d2"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_d2"], mins))
+        end = [
+            _closed_form(co[f"{a}_end"], x[i], x[3 + i], us[i], du[i], w[:, i], i)[0]
+            for a in "pv"
+            for i in range(3)
+        ]
+        out["x"] = tuple(end)
         if record:
-            v = [_affine(co["v"], x0[i], x0[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
-            states = jnp.stack(p + v, axis=-1)
+            v = [_closed_form(co["v"], x[i], x[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
+            ys = (jnp.stack(p + v, axis=1), jnp.stack(us), jnp.stack(ue))
         else:
-            v = [_affine(co["v_end"], x0[i], x0[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
-            states = None
-        out["x"] = tuple(pi[..., -1] for pi in p) + tuple(vi[..., -1] for vi in v)
-        ys = (states, jnp.stack(us), jnp.stack(ue)) if record else None
+            ys = None
         return out, ys
 
     N = ref.x_nom.shape[0] - 1
@@ -334,13 +387,13 @@ def fly(
         node_clear = jnp.min(
             jnp.stack([jnp.sqrt(node_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
         )
-        path_d2 = [jnp.min(d, axis=-1) for d in carry["path_d2"]]
+        path_d2 = carry["path_d2"]
         path_clear = jnp.min(
             jnp.stack([jnp.sqrt(path_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
         )
         path_clear = jnp.minimum(path_clear, node_clear)
     else:
-        node_clear = path_clear = jnp.full(b, jnp.inf, wind.dtype)
+        node_clear = path_clear = jnp.full(b, jnp.inf, dtype)
     metrics = SampleMetrics(
         fuel=carry["fuel"],
         fuel_integral=carry["fuel_integral"],
@@ -361,7 +414,36 @@ def fly(
     return metrics, dict(states=states, u_start=us, u_end=ue)
 
 
-@partial(jax.jit, static_argnames=("with_ratio", "record"))
+@functools.cache
+def _compiler_options() -> dict[str, str]:
+    """XLA:CPU hands single reductions to the YNNPACK library, which runs the per-node path
+    reduction several times slower than XLA's own fused loop; keep them in XLA where the
+    option exists."""
+    options = {"xla_cpu_experimental_ynn_fusion_type": ""}
+    try:
+        jax.jit(lambda x: x, compiler_options=options).lower(0.0).compile()
+    except Exception:  # an XLA without this option
+        return {}
+    return options
+
+
+def _fly_samples_last(plant, ref, policy, wind, eta0, with_ratio, record):
+    out = fly(plant, ref, policy, jnp.moveaxis(wind, 0, -1), eta0.T, with_ratio, record)
+    if not record:
+        return out
+    metrics, rec = out
+    return metrics, {k: jnp.moveaxis(a, -1, 0) for k, a in rec.items()}
+
+
+@functools.cache
+def _fly_batch_jit() -> Callable:
+    return jax.jit(
+        _fly_samples_last,
+        static_argnames=("with_ratio", "record"),
+        compiler_options=_compiler_options(),
+    )
+
+
 def fly_batch(
     plant: Plant,
     ref: Reference,
@@ -370,11 +452,11 @@ def fly_batch(
     eta0: jax.Array,
     with_ratio: bool = False,
     record: bool = False,
-):
-    """`fly` vmapped over samples: wind (n, N, P, 3), eta0 (n, 6); jitted once per shape."""
-    return jax.vmap(fly, in_axes=(None, None, None, 0, 0, None, None))(
-        plant, ref, policy, wind, eta0, with_ratio, record
-    )
+) -> SampleMetrics | tuple[SampleMetrics, dict[str, jax.Array]]:
+    """`fly` over n samples: wind (n, N, P, 3), eta0 (n, 6); metrics (n,), records with the
+    sample axis first. Inside, the sample axis is the innermost one, so every kernel is one
+    vectorised loop over samples. Jitted once per shape."""
+    return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio=with_ratio, record=record)
 
 
 def reference(
@@ -395,10 +477,10 @@ def reference(
         x_nom=a(x_nom),
         u_nom=a(u_nom),
         x_final=a(scenario.x_final),
-        centers=a(scenario.centers),
-        radii=a(scenario.radii),
         q_inv=a(q_inv),
         c=a(c),
+        centers=tuple(tuple(float(v) for v in row) for row in np.asarray(scenario.centers)),
+        radii=tuple(float(r) for r in np.asarray(scenario.radii)),
     )
 
 
