@@ -1,7 +1,6 @@
-"""`jaxscp bench`: throughput of the LQR Monte Carlo evaluator against the same kernel through
-`jax.vmap`, numpy with the batch axis, and a Python loop.
+"""`jaxscp bench`: throughput of the LQR Monte Carlo evaluator against numpy and a Python loop.
 
-All four fly the paper scenario (planar box, y-wind |w| <= 1 m/s, drift) with LQR feedback,
+All three fly the paper scenario (planar box, y-wind |w| <= 1 m/s, drift) with LQR feedback,
 20 sub-steps per interval and path clearance at every sub-step, in float64, in the same run.
 Wind is sampled beforehand (its rate is a row of its own); JAX times exclude compilation.
 Without --quick also the solver strategies: batched tracking-style SCP, and receding-horizon
@@ -76,14 +75,11 @@ def _python_loop(scenario, maps, x_nom, u_nom, K, wind) -> np.ndarray:
     return out
 
 
-_vmapped_fly = jax.jit(jax.vmap(rollout.fly, in_axes=(None, None, None, 0, 0)))
-
-
 def _jax_rate(
-    plant, ref, policy, wind: jax.Array, chunk: int, repeats: int, fly=rollout.fly_batch
+    plant, ref, policy, wind: jax.Array, chunk: int, repeats: int
 ) -> tuple[float, jax.Array]:
-    """Best rollouts/s of `fly` over `repeats` passes through `wind` in chunks (compiled
-    beforehand), each chunk's sample axis sharded across the visible devices."""
+    """Best rollouts/s over `repeats` passes through `wind` in chunks (compiled beforehand),
+    each chunk's sample axis sharded across the visible devices."""
     n = wind.shape[0]
     devices = jax.devices()
     if chunk % len(devices):
@@ -92,13 +88,13 @@ def _jax_rate(
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("samples"))
     eta = jax.device_put(jnp.zeros((chunk, 6)), sharding)
     winds = [jax.device_put(wind[s : s + chunk], sharding) for s in range(0, n, chunk)]
-    fly(plant, ref, policy, winds[0], eta).fuel.block_until_ready()
+    rollout.fly_batch(plant, ref, policy, winds[0], eta).fuel.block_until_ready()
     best, clear = 0.0, None
     for _ in range(repeats):
         t0 = time.perf_counter()
         parts = []
         for w in winds:
-            m = fly(plant, ref, policy, w, eta)
+            m = rollout.fly_batch(plant, ref, policy, w, eta)
             parts.append(m.min_clearance_path)
         clear = jnp.concatenate(parts)
         clear.block_until_ready()
@@ -230,10 +226,6 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     # 1e6 samples: chunks of `chunk` samples per device
     rate_large, _ = _jax_rate(plant, ref, policy, wind_large, chunk * len(jax.devices()), 2)
     rate_sub, clear_sub = _jax_rate(plant, ref, policy, wind_sub, small, 3)
-    # the same kernel through jax.vmap: the sample axis outermost instead of innermost
-    vmap_rate, clear_vmap = _jax_rate(
-        plant, ref, policy, wind_large[:small], small, 3, _vmapped_fly
-    )
     tag_small, tag_large = ("1e3", "4e3") if quick else ("1e4", "1e6")
 
     n_np = small
@@ -249,7 +241,6 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     agree_py = float(np.max(np.abs(clear_py - np.asarray(clear)[:n_py])))
     clear_sub_np = _numpy_batched(scenario, maps, x_nom, u_nom, K, np.asarray(wind_sub[:50]))
     agree_sub = float(np.max(np.abs(clear_sub_np - np.asarray(clear_sub)[:50])))
-    agree_vmap = float(np.max(np.abs(np.asarray(clear_vmap) - np.asarray(clear))))
 
     table = []
     baselines = {"numpy_batched": numpy_rate, "python_loop": python_rate}
@@ -261,9 +252,6 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     for name, value in measures.items():
         for base, base_value in baselines.items():
             table.append((name, value, "rollouts/s", base, base_value, value / base_value))
-    name = f"lqr_rollouts_per_s_{tag_small}"
-    table.append((name, rate_small, "rollouts/s", "jax_vmap", vmap_rate, rate_small / vmap_rate))
-    baselines["jax_vmap"] = vmap_rate
     for base, base_value in baselines.items():
         table.append((f"{base}_rollouts_per_s", base_value, "rollouts/s", "", np.nan, np.nan))
     for name, value in rows:
@@ -286,7 +274,6 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     table.append(("max_abs_diff_numpy_min_clearance", agree_np, "m", "", np.nan, np.nan))
     table.append(("max_abs_diff_python_min_clearance", agree_py, "m", "", np.nan, np.nan))
     table.append(("max_abs_diff_numpy_min_clearance_substep", agree_sub, "m", "", np.nan, np.nan))
-    table.append(("max_abs_diff_jax_vmap_min_clearance", agree_vmap, "m", "", np.nan, np.nan))
     folder = Path(results_root) / "bench"
     folder.mkdir(parents=True, exist_ok=True)
     frame = pd.DataFrame(table, columns=COLUMNS)
@@ -294,7 +281,7 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     for row in table:
         log.info("bench: %s = %.4g %s (baseline %s)", row[0], row[1], row[2], row[3] or "-")
     receding_diff = [r[1] for r in table if r[0] == "max_abs_diff_receding_scp_min_clearance"]
-    worst = max(agree_np, agree_py, agree_sub, agree_vmap, *receding_diff)
+    worst = max(agree_np, agree_py, agree_sub, *receding_diff)
     if worst > 1e-8:
         raise RuntimeError(f"bench: implementations disagree by {worst:.3g} m")
     return folder

@@ -121,19 +121,15 @@ def test_zero_wind_reproduces_nominal(setup, nominal):
 
 @pytest.mark.parametrize("wind_class", ["piecewise_interval", "piecewise_substep"])
 def test_vmap_equals_single_sample(setup, wind_class):
-    """The samples-last batch kernel, `jax.vmap(fly)` and one flight at a time agree."""
     sc, plant, ref, pol = setup["scenario"], setup["plant"], setup["ref"], setup["lqr"]
     spec = WindSpec(w_max=1.0, axes=(0, 1), n_intervals=sc.n_intervals, n_substeps=S, dt=sc.dt)
     wind = sample_wind(jax.random.key(1), jnp.arange(6), wind_class, spec)
     eta = 0.1 * jax.random.normal(jax.random.key(2), (6, 6))
     batch = rollout.fly_batch(plant, ref, pol, wind, eta).to_numpy()
-    vmapped = jax.jit(jax.vmap(rollout.fly, in_axes=(None, None, None, 0, 0)))
-    mapped = vmapped(plant, ref, pol, wind, eta).to_numpy()
     for i in range(6):
         one = _fly(plant, ref, pol, wind[i], eta[i]).to_numpy()
         for k, v in one.items():
             np.testing.assert_allclose(batch[k][i], v, rtol=1e-13, atol=1e-13, err_msg=k)
-            np.testing.assert_allclose(mapped[k][i], v, rtol=1e-13, atol=1e-13, err_msg=k)
 
 
 def test_clearance_gradient_is_that_of_the_path_minimum(setup):

@@ -1,22 +1,17 @@
-"""Batched rollouts: a `lax.scan` over nodes, the sub-steps in closed form, over many samples.
+"""Vmapped rollouts: `jax.vmap` over samples of a `lax.scan` over nodes, sub-steps in closed form.
 
 The physics is that of `jaxscp.simulate`: in interval k the force ramps from u_start_k to
 u_end_k (saturated), S sub-steps of h = dt / S with the wind held over each, each propagated
 with the exact FOH sub-step map. The point mass is a double integrator per axis, so the
 sub-step map is a handful of scalars per axis (`Plant`); the kernel is written with scalar
-components, which XLA turns into fused loops over the samples.
-
-`fly` takes any trailing sample axes (none for one flight; `jax.vmap(fly)` works and is what
-the adversarial search differentiates). `fly_batch` puts the sample axis last rather than
-vmapping, so that it is the innermost, contiguous axis of every kernel: each kernel is then one
-vectorised loop over samples, the sub-step minimum of the path distances is one reduction for
-all spheres, and the plant and obstacles enter as compiled-in constants. Against a vmap with
-traced constants this is about 1.6x the rollouts per second (`jaxscp bench`).
+components, which XLA turns into fused loops over the batch. The plant and the obstacles are
+plain numbers compiled in as constants, and the sub-step minimum of the distances to all
+spheres is one reduction per node, so the sub-step positions are computed once.
 
 A policy gives the correction added to the nominal ramp from the deviation eta_k = x_k - x_nom_k
 observed at node k. Policies are pytrees with `node_inputs()` (arrays with a leading node axis,
 scanned) and `correction(inputs_k, eta) -> (du_start, du_end)` on scalar components; new
-batchable strategies register a builder in `POLICIES`.
+vmappable strategies register a builder in `POLICIES`.
 """
 
 from __future__ import annotations
@@ -46,7 +41,7 @@ Scalars = tuple[jax.Array, ...]
 class Plant:
     """One sub-step of the exact FOH map, per axis: p+ = p + pv v + pm ua + pp ub + zp + pw w,
     v+ = v + vm ua + vp ub + zv + vw w; and the actuator limits. Plain numbers, so a jitted
-    flight compiles them in as constants (on traced coefficients it runs about 1.8x slower)."""
+    flight has them as constants."""
 
     pv: float  # s
     pm: float  # s^2 / kg
@@ -193,9 +188,8 @@ def _ratio(q_inv: jax.Array, c: jax.Array, eta: Scalars) -> jax.Array:
 
 @jax.custom_jvp
 def _min_over_substeps(arrays: tuple[jax.Array, ...]) -> tuple[jax.Array, ...]:
-    """Per array (S, *b) its minimum over the leading axis, as one reduction: the operands'
-    shared inputs (the sub-step positions) are computed once for all of them. Differentiated
-    like `jnp.min`."""
+    """Per array (S,) its minimum, as one reduction: the operands' shared inputs (the sub-step
+    positions) are computed once for all of them. Differentiated like `jnp.min`."""
     return jax.lax.reduce(
         arrays,
         tuple(jnp.array(jnp.inf, a.dtype) for a in arrays),
@@ -256,18 +250,13 @@ def _coefficients(plant: Plant, pieces: int) -> dict[str, dict[str, np.ndarray]]
 
 
 def _closed_form(c, x0, v0, us, du, w, i):
-    """One axis of the closed form at the sub-step ends (S, *b) (or the last one): constant
-    coefficients (S,) times per-sample values b."""
-    b = x0.ndim
-
-    def col(a):
-        return jnp.asarray(a, x0.dtype).reshape(a.shape[:1] + (1,) * b)
-
-    out = col(c["x"]) * x0 + col(c["v"]) * v0 + col(c["us"]) * us + col(c["du"]) * du
-    out = out + col(c["z"][:, i])
+    """One axis of the closed form: vectors over the sub-steps (or the last one)."""
+    const = partial(jnp.asarray, dtype=x0.dtype)
+    out = const(c["x"]) * x0 + const(c["v"]) * v0 + const(c["us"]) * us + const(c["du"]) * du
+    out = out + const(c["z"][:, i])
     if w.shape[0] == 1:
-        return out + col(c["w"][:, 0]) * w[0]
-    return out + jnp.tensordot(jnp.asarray(c["w"], x0.dtype), w, axes=1)  # (S, pieces) @ w
+        return out + const(c["w"][:, 0]) * w[0]
+    return out + const(c["w"]) @ w  # a (sub-steps x pieces) product: a matmul over the batch
 
 
 def fly(
@@ -279,12 +268,11 @@ def fly(
     with_ratio: bool = False,
     record: bool = False,
 ) -> SampleMetrics | tuple[SampleMetrics, dict[str, jax.Array]]:
-    """Flights with trailing sample axes b (none for one flight): wind (N, P, 3, *b) held over
-    P equal parts of each interval (P divides S), initial deviations eta0 (6, *b). With
-    `record`, also the states at every sub-step end (N, S, 6, *b) and the saturated ramps
-    u_start, u_end (N, 3, *b). Metrics have shape b."""
+    """One flight: wind (N, P, 3) held over P equal parts of each interval (P divides S),
+    initial deviation eta0 (6,). With `record`, also the states at every sub-step end
+    (N, S, 6) and the saturated ramps u_start, u_end (N, 3)."""
     J = len(ref.radii)
-    b = eta0.shape[1:]
+    b = ()  # one sample: scalar carries
     dtype = wind.dtype
     co = _coefficients(plant, wind.shape[1])
     x0 = tuple(ref.x_nom[0, i] + eta0[i] for i in range(6))
@@ -339,8 +327,8 @@ def fly(
         out["fuel"] = carry["fuel"] + norm_start
         out["fuel_integral"] = carry["fuel_integral"] + plant.dt * gl
         out["max_thrust"] = jnp.maximum(carry["max_thrust"], jnp.maximum(norm_start, norm_end))
-        # The sub-step positions read the node's state and ramp from memory; fused into them,
-        # the feedback would be recomputed at every sub-step.
+        # The sub-step positions read the node's state and ramp from memory: without the
+        # barrier XLA fuses the feedback into the sub-step kernel, recomputing it per sub-step.
         x, us, du = jax.lax.optimization_barrier((x, us, du))
         p = [_closed_form(co["p"], x[i], x[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
         if J:
@@ -354,7 +342,7 @@ def fly(
         out["x"] = tuple(end)
         if record:
             v = [_closed_form(co["v"], x[i], x[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
-            ys = (jnp.stack(p + v, axis=1), jnp.stack(us), jnp.stack(ue))
+            ys = (jnp.stack(p + v, axis=-1), jnp.stack(us), jnp.stack(ue))
         else:
             ys = None
         return out, ys
@@ -427,21 +415,16 @@ def _compiler_options() -> dict[str, str]:
     return options
 
 
-def _fly_samples_last(plant, ref, policy, wind, eta0, with_ratio, record):
-    out = fly(plant, ref, policy, jnp.moveaxis(wind, 0, -1), eta0.T, with_ratio, record)
-    if not record:
-        return out
-    metrics, rec = out
-    return metrics, {k: jnp.moveaxis(a, -1, 0) for k, a in rec.items()}
+def _fly_vmapped(plant, ref, policy, wind, eta0, with_ratio, record):
+    return jax.vmap(fly, in_axes=(None, None, None, 0, 0, None, None))(
+        plant, ref, policy, wind, eta0, with_ratio, record
+    )
 
 
 @functools.cache
 def _fly_batch_jit() -> Callable:
-    return jax.jit(
-        _fly_samples_last,
-        static_argnames=("with_ratio", "record"),
-        compiler_options=_compiler_options(),
-    )
+    options = _compiler_options()
+    return jax.jit(_fly_vmapped, static_argnums=(5, 6), compiler_options=options)
 
 
 def fly_batch(
@@ -453,10 +436,8 @@ def fly_batch(
     with_ratio: bool = False,
     record: bool = False,
 ) -> SampleMetrics | tuple[SampleMetrics, dict[str, jax.Array]]:
-    """`fly` over n samples: wind (n, N, P, 3), eta0 (n, 6); metrics (n,), records with the
-    sample axis first. Inside, the sample axis is the innermost one, so every kernel is one
-    vectorised loop over samples. Jitted once per shape."""
-    return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio=with_ratio, record=record)
+    """`fly` vmapped over samples: wind (n, N, P, 3), eta0 (n, 6); jitted once per shape."""
+    return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio, record)
 
 
 def reference(
