@@ -195,7 +195,8 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     scenario: Scenario = study.scenario
     nominal = ScpEngine(scenario, study.scp).solve(nominal_segment(scenario)).trajectory
     S = 20
-    plant = rollout.make_plant(scenario, S)
+    wind_axes = (1,)  # the paper's y-wind
+    plant = rollout.make_plant(scenario, S, wind_axes)
     ref = rollout.reference(scenario, nominal.x, nominal.u)
     K = tracking_gains(scenario, study.lqr)
     policy = rollout.POLICIES["lqr"](
@@ -204,7 +205,7 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     maps = substep_maps(scenario, S)
     x_nom, u_nom = np.asarray(nominal.x), np.asarray(nominal.u)
     spec = WindSpec(
-        w_max=1.0, axes=(1,), n_intervals=scenario.n_intervals, n_substeps=S, dt=scenario.dt
+        w_max=1.0, axes=wind_axes, n_intervals=scenario.n_intervals, n_substeps=S, dt=scenario.dt
     )
     key = jax.random.key(0)
     small, large = (1_000, 4_000) if quick else (10_000, 1_000_000)

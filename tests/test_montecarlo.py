@@ -132,6 +132,26 @@ def test_vmap_equals_single_sample(setup, wind_class):
             np.testing.assert_allclose(batch[k][i], v, rtol=1e-13, atol=1e-13, err_msg=k)
 
 
+@pytest.mark.parametrize("wind_class", ["piecewise_interval", "piecewise_substep"])
+def test_plant_wind_axes_leave_out_only_zero_products(setup, wind_class):
+    """A plant for y-wind flies y-winds exactly like the full plant, and ignores the wind's
+    other components (the study's wind has none)."""
+    sc, ref, pol = setup["scenario"], setup["ref"], setup["lqr"]
+    y_only = rollout.make_plant(sc, S, (1,))
+    spec = WindSpec(w_max=1.0, axes=(1,), n_intervals=sc.n_intervals, n_substeps=S, dt=sc.dt)
+    wind = sample_wind(jax.random.key(9), jnp.arange(4), wind_class, spec)
+    eta = 0.1 * jax.random.normal(jax.random.key(10), (4, 6))
+    full = rollout.fly_batch(setup["plant"], ref, pol, wind, eta).to_numpy()
+    got = rollout.fly_batch(y_only, ref, pol, wind, eta).to_numpy()
+    stray = wind.at[..., 0].set(0.7).at[..., 2].set(-0.4)
+    ignored = rollout.fly_batch(y_only, ref, pol, stray, eta).to_numpy()
+    for k in full:
+        np.testing.assert_array_equal(got[k], full[k], err_msg=k)
+        np.testing.assert_array_equal(ignored[k], full[k], err_msg=k)
+    with pytest.raises(ValueError, match="wind_axes"):
+        rollout.make_plant(sc, S, (3,))
+
+
 def test_clearance_gradient_is_that_of_the_path_minimum(setup):
     """The one-pass sub-step minimum differentiates like jnp.min over the recorded path."""
     sc, plant, ref, pol = setup["scenario"], setup["plant"], setup["ref"], setup["lqr"]
@@ -325,6 +345,20 @@ def test_adversarial_beats_random_on_undersized_funnel(setup, paper, nominal):
     # the worst case respects the bound and starts inside E_0
     assert np.linalg.norm(worst.wind, axis=-1).max() <= 0.5 * (1 + 1e-12)
     assert worst.eta0 @ np.linalg.inv(funnel.Q[0]) @ worst.eta0 <= 1 + 1e-9
+
+
+def test_adversarial_ascent_stays_in_the_wind_axes(setup):
+    """The ascent direction is the gradient within the study's wind axes: a plant that sees
+    every axis and one that sees only y find the same worst open-loop flight."""
+    sc, ref, pol = setup["scenario"], setup["ref"], setup["open_loop"]
+    spec = WindSpec(w_max=1.0, axes=(1,), n_intervals=sc.n_intervals, n_substeps=S, dt=sc.dt)
+    found = [
+        adversarial.search(plant, ref, pol, spec, jax.random.key(4), 4, 5, "penetration")
+        for plant in (setup["plant"], rollout.make_plant(sc, S, (1,)))
+    ]
+    assert found[0].value == pytest.approx(found[1].value, rel=0, abs=1e-9)
+    np.testing.assert_allclose(found[0].wind, found[1].wind, rtol=0, atol=1e-9)
+    assert not np.any(found[0].wind[..., [0, 2]])
 
 
 def mc_config(**kw):

@@ -55,6 +55,7 @@ def _step(plant, ref, policy, w, eta, step, mask, w_max, ratio):
 
     grad = jax.vmap(jax.value_and_grad(value, argnums=(0, 1), has_aux=True))
     (v, m), (gw, geta) = grad(w, eta)
+    gw = gw * mask  # the ascent direction within the wind axes, then normalised
     gnorm = jnp.linalg.norm(gw, axis=-1, keepdims=True)
     w_next = _project_wind(w + step * w_max * gw / jnp.maximum(gnorm, 1e-300), mask, w_max)
     q_inv0 = jnp.where(ratio, ref.q_inv[0], jnp.eye(6, dtype=w.dtype))  # no funnel: unused

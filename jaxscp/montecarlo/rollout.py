@@ -57,6 +57,7 @@ class Plant:
     thrust_max: float  # N, inf if none
     n_substeps: int
     dt: float  # s
+    wind_axes: tuple[int, ...]  # the axes the wind blows along; its other components are ignored
 
 
 # A pytree without leaves: every field is static, so jit specialises on the plant.
@@ -65,8 +66,14 @@ jax.tree_util.register_dataclass(
 )
 
 
-def make_plant(scenario: Scenario, n_substeps: int) -> Plant:
-    """The scalar sub-step map of `simulate.substep_maps`, checked to have the point-mass form."""
+def make_plant(
+    scenario: Scenario, n_substeps: int, wind_axes: tuple[int, ...] = (0, 1, 2)
+) -> Plant:
+    """The scalar sub-step map of `simulate.substep_maps`, checked to have the point-mass form;
+    the wind acts along `wind_axes` (a study's wind axes: the products with the always-zero
+    components of the others are left out)."""
+    if not wind_axes or any(a not in (0, 1, 2) for a in wind_axes):
+        raise ValueError(f"wind_axes: must be a non-empty subset of (0, 1, 2), got {wind_axes}")
     m = substep_maps(scenario, n_substeps)
     A, Bm, Bp, E, z = (np.asarray(a) for a in (m.A, m.B_minus, m.B_plus, m.E, m.z))
     I3, O3 = np.eye(3), np.zeros((3, 3))
@@ -100,6 +107,7 @@ def make_plant(scenario: Scenario, n_substeps: int) -> Plant:
         thrust_max=math.inf if scenario.thrust_max is None else float(scenario.thrust_max),
         n_substeps=n_substeps,
         dt=scenario.dt,
+        wind_axes=tuple(sorted(set(wind_axes))),
     )
 
 
@@ -249,11 +257,14 @@ def _coefficients(plant: Plant, pieces: int) -> dict[str, dict[str, np.ndarray]]
     )
 
 
-def _closed_form(c, x0, v0, us, du, w, i):
-    """One axis of the closed form: vectors over the sub-steps (or the last one)."""
+def _closed_form(c, x0, v0, us, du, w, i, windy):
+    """One axis of the closed form: vectors over the sub-steps (or the last one); the wind
+    term only where the axis is `windy`."""
     const = partial(jnp.asarray, dtype=x0.dtype)
     out = const(c["x"]) * x0 + const(c["v"]) * v0 + const(c["us"]) * us + const(c["du"]) * du
     out = out + const(c["z"][:, i])
+    if not windy:
+        return out
     if w.shape[0] == 1:
         return out + const(c["w"][:, 0]) * w[0]
     return out + const(c["w"]) @ w  # a (sub-steps x pieces) product: a matmul over the batch
@@ -330,18 +341,18 @@ def fly(
         # The sub-step positions read the node's state and ramp from memory: without the
         # barrier XLA fuses the feedback into the sub-step kernel, recomputing it per sub-step.
         x, us, du = jax.lax.optimization_barrier((x, us, du))
-        p = [_closed_form(co["p"], x[i], x[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
+
+        def closed_form(c, i):
+            windy = i in plant.wind_axes
+            return _closed_form(c, x[i], x[3 + i], us[i], du[i], w[:, i], i, windy)
+
+        p = [closed_form(co["p"], i) for i in range(3)]
         if J:
             mins = _min_over_substeps(tuple(_dist2(p, ref)))
             out["path_d2"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_d2"], mins))
-        end = [
-            _closed_form(co[f"{a}_end"], x[i], x[3 + i], us[i], du[i], w[:, i], i)[0]
-            for a in "pv"
-            for i in range(3)
-        ]
-        out["x"] = tuple(end)
+        out["x"] = tuple(closed_form(co[f"{a}_end"], i)[0] for a in "pv" for i in range(3))
         if record:
-            v = [_closed_form(co["v"], x[i], x[3 + i], us[i], du[i], w[:, i], i) for i in range(3)]
+            v = [closed_form(co["v"], i) for i in range(3)]
             ys = (jnp.stack(p + v, axis=-1), jnp.stack(us), jnp.stack(ue))
         else:
             ys = None

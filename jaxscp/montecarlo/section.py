@@ -218,7 +218,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     scenario = ctx.study.scenario
     dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
     funnel = _funnel(ctx, cfg)
-    plant = rollout.make_plant(scenario, cfg.n_substeps)
+    plant = rollout.make_plant(scenario, cfg.n_substeps, cfg.axes)
     source = rollout.PolicySource(
         scenario=scenario, lqr_gains=tracking_gains(scenario, ctx.study.lqr), funnel=funnel
     )
