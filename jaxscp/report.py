@@ -82,8 +82,62 @@ def bench_table(bench: pd.DataFrame) -> str:
     return _markdown(header, rows)
 
 
+# The thesis's fuel and obstacle violation per strategy, as its figure captions print them
+# (Figures 1, 3-8; open loop is Figure 2).
+THESIS_FUEL_VIOLATION: dict[str, str] = {
+    "nominal": "214.04 / 0.0",
+    "open_loop": "214.04 / 0.0",
+    "lqr": "214.04 / 2.99",
+    "receding_scp": "226.47 / 0",
+    "receding_scp_halfspace": "215.72 / 0",
+    "receding_scp_warc": "214.61 / 0",
+    "tracking_scp": "214.60 / 4.978",
+    "tracking_scp_margin": "215.81 / 0",
+}
+
+
+def strategies_table(strategies: pd.DataFrame, thesis: dict[str, str] | None = None) -> str:
+    """A strategies study's `strategies.csv` as a Markdown table, one row per strategy; with
+    `thesis`, a last column of the thesis's fuel / violation."""
+    header = [
+        "strategy",
+        "fuel (N)",
+        "∫‖u‖dt (N s)",
+        "node violation (m)",
+        "min clearance nodes / path (m)",
+        "collided",
+        "terminal error",
+        "max thrust (N)",
+        "wall (s)",
+    ]
+    if thesis is not None:
+        header.append("thesis fuel / violation")
+    rows = []
+    for r in strategies.to_dict("records"):
+        row = [
+            str(r["strategy"]),
+            f"{r['fuel']:.2f}",
+            f"{r['fuel_integral']:.2f}",
+            f"{r['node_violation']:.3f}",
+            f"{r['min_clearance_node']:.3f} / {r['min_clearance_path']:.3f}",
+            "yes" if r["collided"] else "no",
+            f"{r['terminal_error']:.3f}",
+            f"{r['max_thrust']:.2f}",
+            f"{r['wall_s']:.2f}",
+        ]
+        if thesis is not None:
+            row.append(thesis.get(str(r["strategy"]), MISSING))
+        rows.append(row)
+    return _markdown(header, rows)
+
+
 # marker -> (CSV under the results root, table maker)
 TABLES: dict[str, tuple[str, Callable[[pd.DataFrame], str]]] = {
+    "STRATEGY_TABLE": (
+        "paper/strategies.csv",
+        lambda frame: strategies_table(frame, THESIS_FUEL_VIOLATION),
+    ),
+    "FORCE_TABLE": ("paper_force/strategies.csv", strategies_table),
     "MC_TABLE": ("montecarlo/summary.csv", montecarlo_table),
     "BENCH_TABLE": ("bench/bench.csv", bench_table),
 }
