@@ -28,6 +28,12 @@ PER_INTERVAL = ("constant", "piecewise_interval")  # classes held over whole int
 AXES = {"x": 0, "y": 1, "z": 2}
 
 
+def check_axes(axes: tuple[int, ...], field: str = "axes") -> None:
+    """ValueError naming `field` unless `axes` is a non-empty subset of (0, 1, 2)."""
+    if not axes or any(a not in (0, 1, 2) for a in axes):
+        raise ValueError(f"{field}: must be a non-empty subset of (0, 1, 2), got {axes}")
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class WindSpec:
     """Static description of the profiles to draw (hashable, a jit static argument)."""
@@ -42,8 +48,7 @@ class WindSpec:
     def __post_init__(self) -> None:
         if not self.w_max >= 0:
             raise ValueError(f"w_max: must be >= 0, got {self.w_max}")
-        if not self.axes or any(a not in (0, 1, 2) for a in self.axes):
-            raise ValueError(f"axes: must be a non-empty subset of (0, 1, 2), got {self.axes}")
+        check_axes(self.axes)
         if not 0 <= self.extreme_fraction <= 1:
             raise ValueError("extreme_fraction: must lie in [0, 1]")
 

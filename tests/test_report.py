@@ -50,35 +50,37 @@ def test_montecarlo_row_formats_and_missing_values():
     assert cells[7].strip() == "0 (≤ 3.7e-04), 0.9600" and cells[9].strip() == "2"
 
 
-def test_strategies_row_formats_and_thesis_column():
-    frame = pd.DataFrame(
-        [
-            dict(
-                strategy="lqr",
-                fuel=198.9012,
-                fuel_integral=79.5476,
-                node_violation=1.14963,
-                min_clearance_node=-0.595086,
-                min_clearance_path=-0.735116,
-                collided=True,
-                terminal_error=1.01045,
-                max_thrust=10.3815,
-                wall_s=0.0140816,
-            ),
-            dict(
-                strategy="new_strategy",
-                fuel=1.0,
-                fuel_integral=2.0,
-                node_violation=0.0,
-                min_clearance_node=0.5,
-                min_clearance_path=0.25,
-                collided=False,
-                terminal_error=0.0,
-                max_thrust=3.0,
-                wall_s=1.0,
-            ),
-        ]
+def strategy_row(**kw):
+    row = dict(
+        strategy="lqr",
+        fuel=198.9012,
+        fuel_integral=79.5476,
+        node_violation=1.14963,
+        min_clearance_node=-0.595086,
+        min_clearance_path=-0.735116,
+        collided=True,
+        terminal_error=1.01045,
+        max_thrust=10.3815,
+        wall_s=0.0140816,
     )
+    row.update(kw)
+    return row
+
+
+def test_strategies_row_formats_and_thesis_column():
+    other = strategy_row(
+        strategy="new_strategy",
+        fuel=1.0,
+        fuel_integral=2.0,
+        node_violation=0.0,
+        min_clearance_node=0.5,
+        min_clearance_path=0.25,
+        collided=False,
+        terminal_error=0.0,
+        max_thrust=3.0,
+        wall_s=1.0,
+    )
+    frame = pd.DataFrame([strategy_row(), other])
     lines = report.strategies_table(frame, report.THESIS_FUEL_VIOLATION).splitlines()
     assert lines[2] == (
         "| lqr | 198.90 | 79.55 | 1.150 | -0.595 / -0.735 | yes | 1.010 | 10.38 | 0.01 "

@@ -32,6 +32,7 @@ import numpy as np
 from jaxscp.config import ConfigError, Scenario
 from jaxscp.metrics import GL_NODES, GL_WEIGHTS
 from jaxscp.simulate import substep_maps
+from jaxscp.wind import check_axes
 
 log = logging.getLogger("jaxscp")
 Scalars = tuple[jax.Array, ...]
@@ -72,8 +73,7 @@ def make_plant(
     """The scalar sub-step map of `simulate.substep_maps`, checked to have the point-mass form;
     the wind acts along `wind_axes` (a study's wind axes: the products with the always-zero
     components of the others are left out)."""
-    if not wind_axes or any(a not in (0, 1, 2) for a in wind_axes):
-        raise ValueError(f"wind_axes: must be a non-empty subset of (0, 1, 2), got {wind_axes}")
+    check_axes(wind_axes, "wind_axes")
     m = substep_maps(scenario, n_substeps)
     A, Bm, Bp, E, z = (np.asarray(a) for a in (m.A, m.B_minus, m.B_plus, m.E, m.z))
     I3, O3 = np.eye(3), np.zeros((3, 3))
@@ -252,9 +252,7 @@ def _coefficients(plant: Plant, pieces: int) -> dict[str, dict[str, np.ndarray]]
         z=(mask.sum(axis=1)[None, :] * zv[:, None]).T,
         w=(mask * plant.vw) @ group,
     )
-    return dict(
-        p=p, v=v, p_end={k: a[-1:] for k, a in p.items()}, v_end={k: a[-1:] for k, a in v.items()}
-    )
+    return dict(p=p, v=v, v_end={k: a[-1:] for k, a in v.items()})
 
 
 def _closed_form(c, x0, v0, us, du, w, i, windy):
@@ -350,7 +348,8 @@ def fly(
         if J:
             mins = _min_over_substeps(tuple(_dist2(p, ref)))
             out["path_d2"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_d2"], mins))
-        out["x"] = tuple(closed_form(co[f"{a}_end"], i)[0] for a in "pv" for i in range(3))
+        v_end = [closed_form(co["v_end"], i)[0] for i in range(3)]
+        out["x"] = tuple(pi[-1] for pi in p) + tuple(v_end)
         if record:
             v = [closed_form(co["v"], i) for i in range(3)]
             ys = (jnp.stack(p + v, axis=-1), jnp.stack(us), jnp.stack(ue))
