@@ -18,6 +18,11 @@ Vec3 = tuple[float, float, float]
 Vec6 = tuple[float, float, float, float, float, float]
 
 
+# Every number in a study, in SI units, is at most this in magnitude: far beyond any physical
+# value of a quadrotor study, and far from where products and squares overflow.
+MAGNITUDE_LIMIT = 1.0e9
+
+
 class ConfigError(ValueError):
     """A configuration value is missing, unknown or invalid; the message names the field."""
 
@@ -56,10 +61,14 @@ def _convert(value: Any, annotation: Any, path: str) -> Any:
             _fail(path, f"expected a number, got {value!r}")
         if not math.isfinite(value):
             _fail(path, f"must be finite, got {value!r}")
+        if abs(value) > MAGNITUDE_LIMIT:
+            _fail(path, f"must be at most {MAGNITUDE_LIMIT:g} in magnitude, got {value!r}")
         return float(value)
     if annotation is int:
         if isinstance(value, bool) or not isinstance(value, int):
             _fail(path, f"expected an integer, got {value!r}")
+        if abs(value) > MAGNITUDE_LIMIT:
+            _fail(path, f"must be at most {MAGNITUDE_LIMIT:g} in magnitude, got {value!r}")
         return int(value)
     if annotation is bool:
         if not isinstance(value, bool):
@@ -245,6 +254,42 @@ class ScpConfig:
             raise ConfigError("tie_break_direction: must be non-zero")
 
 
+AXES = {"x": 0, "y": 1, "z": 2}  # wind axis letters
+W_MAX_LIMIT = 1.0e3  # m/s or m/s^2: far beyond any wind a quadrotor study needs
+
+
+def check_wind_axes(axes: str, field: str = "wind_axes") -> None:
+    """ValueError naming `field` unless `axes` is a string of distinct letters of 'xyz'."""
+    if not isinstance(axes, str) or not axes or any(a not in AXES for a in axes):
+        raise ValueError(f"{field}: must be distinct letters of 'xyz', got {axes!r}")
+    if len(set(axes)) != len(axes):
+        raise ValueError(f"{field}: must be distinct letters of 'xyz', got {axes!r}")
+
+
+def axis_indices(axes: str) -> tuple[int, ...]:
+    """Sorted axis numbers of axis letters: 'yx' -> (0, 1)."""
+    return tuple(sorted(AXES[a] for a in axes))
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class WindConfig:
+    """A study's wind bound, the `[wind]` table: ||w(t)||_2 <= w_max along `axes`; the
+    funnel certifies against it and the Monte Carlo samples within it."""
+
+    w_max: float  # m/s (drift channel) or m/s^2 (force channel)
+    axes: str = "y"  # axis letters the wind blows along, e.g. "y" or "xy"
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.w_max <= W_MAX_LIMIT:
+            raise ConfigError(
+                f"w_max: must lie in [0, {W_MAX_LIMIT:g}] (m/s or m/s^2), got {self.w_max}"
+            )
+        try:
+            check_wind_axes(self.axes, "axes")
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
+
+
 def _paper_scenario() -> Scenario:
     return Scenario(
         mass=1.0,
@@ -290,7 +335,11 @@ def scenario_from_mapping(data: Mapping[str, Any], path: str = "scenario") -> Sc
 
 
 __all__ = [
+    "AXES",
     "ConfigError",
+    "WindConfig",
+    "axis_indices",
+    "check_wind_axes",
     "Scenario",
     "ScpConfig",
     "Sphere",

@@ -31,11 +31,11 @@ def montecarlo_table(summary: pd.DataFrame) -> str:
         "strategy",
         "wind class",
         "n",
-        "collisions (rate, 95 % CI)",
+        "collisions (rate, two-sided 95 % CP interval; one-sided 95 % bound)",
         "fuel mean / p95 (N)",
         "terminal error p95",
         "min clearance p01 / min (m)",
-        "escapes (CI high), ratio max",
+        "escapes (one-sided 95 % bound), ratio max",
         "adversarial min clearance / ratio",
         "solver-flagged samples",
     ]
@@ -43,8 +43,10 @@ def montecarlo_table(summary: pd.DataFrame) -> str:
     for r in summary.to_dict("records"):
         escapes = MISSING
         if not pd.isna(r["escapes"]):
-            ci, ratio = _num(r["escape_ci_high"], ".1e"), _num(r["ratio_max"], ".4f")
+            ci, ratio = _num(r["escape_cp95_one_sided_high"], ".1e"), _num(r["ratio_max"], ".4f")
             escapes = f"{int(r['escapes'])} (≤ {ci}), {ratio}"
+            if str(r.get("certificate_covers")) == "False":  # NaN where no funnel
+                escapes += ", not covered by the certificate"
         flagged = r.get("solver_flagged", float("nan"))
         rows.append(
             [
@@ -52,7 +54,9 @@ def montecarlo_table(summary: pd.DataFrame) -> str:
                 str(r["wind_class"]),
                 str(int(r["n"])),
                 f"{int(r['collisions'])} ({r['collision_rate']:.3f}, "
-                f"{r['collision_ci_low']:.3f}–{r['collision_ci_high']:.3f})",
+                f"{r['collision_cp95_two_sided_low']:.3f}–"
+                f"{r['collision_cp95_two_sided_high']:.3f}; "
+                f"≤ {r['collision_cp95_one_sided_high']:.1e})",
                 f"{r['fuel_mean']:.2f} / {r['fuel_p95']:.2f}",
                 f"{r['terminal_error_p95']:.3f}",
                 f"{r['min_clearance_p01']:.3f} / {r['min_clearance_min']:.3f}",
@@ -108,7 +112,6 @@ def strategies_table(strategies: pd.DataFrame, thesis: dict[str, str] | None = N
         "collided",
         "terminal error",
         "max thrust (N)",
-        "wall (s)",
     ]
     if thesis is not None:
         header.append("thesis fuel / violation")
@@ -123,7 +126,6 @@ def strategies_table(strategies: pd.DataFrame, thesis: dict[str, str] | None = N
             "yes" if r["collided"] else "no",
             f"{r['terminal_error']:.3f}",
             f"{r['max_thrust']:.2f}",
-            f"{r['wall_s']:.2f}",
         ]
         if thesis is not None:
             row.append(thesis.get(str(r["strategy"]), MISSING))

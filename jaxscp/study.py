@@ -9,9 +9,11 @@ import json
 import logging
 import os
 import platform
+import re
 import shutil
 import tempfile
 import time
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -25,6 +27,7 @@ from jaxscp.config import (
     ConfigError,
     Scenario,
     ScpConfig,
+    WindConfig,
     from_mapping,
     scenario_from_mapping,
     to_mapping,
@@ -44,6 +47,11 @@ SECTIONS: dict[str, str] = {
 }
 
 
+# Sections that read the `[wind]` table, and its fields -> the section config's field names.
+WIND_SECTIONS = ("funnel", "montecarlo")
+WIND_FIELDS = {"w_max": "w_max", "axes": "wind_axes"}
+
+
 @dataclass(frozen=True, kw_only=True)
 class Study:
     """A parsed study file."""
@@ -52,17 +60,27 @@ class Study:
     scenario: Scenario
     scp: ScpConfig
     lqr: LqrConfig = field(default_factory=LqrConfig)
+    wind: WindConfig | None = None  # the wind bound the funnel and the Monte Carlo share
     sections: Mapping[str, Any] = field(default_factory=dict)  # table name -> section config
     source: Path | None = None
 
     def to_mapping(self) -> dict[str, Any]:
-        return {
+        """The study as the tables of its file (JSON-ready; `study_from_mapping` inverts it)."""
+        out = {
             "name": self.name,
             "scenario": to_mapping(self.scenario),
             "scp": to_mapping(self.scp),
             "lqr": to_mapping(self.lqr),
-            **{k: to_mapping(v) for k, v in self.sections.items()},
         }
+        if self.wind is not None:
+            out["wind"] = to_mapping(self.wind)
+        for key, cfg in self.sections.items():
+            table = to_mapping(cfg)
+            if key in WIND_SECTIONS:
+                for name in WIND_FIELDS.values():
+                    table.pop(name)
+            out[key] = table
+        return out
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -98,7 +116,7 @@ def section_module(name: str):
 
 def study_from_mapping(data: Mapping[str, Any], source: Path | None = None) -> Study:
     data = dict(data)
-    known = {"name", "scenario", "scp", "lqr", *SECTIONS}
+    known = {"name", "scenario", "scp", "lqr", "wind", *SECTIONS}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{unknown[0]}: unknown key (known: {', '.join(sorted(known))})")
@@ -107,17 +125,43 @@ def study_from_mapping(data: Mapping[str, Any], source: Path | None = None) -> S
     name = data.get("name") or (source.stem if source else None)
     if not isinstance(name, str) or not name:
         raise ConfigError("name: missing study name")
+    check_study_name(name)
     scenario = scenario_from_mapping(data["scenario"])
     scp = from_mapping(ScpConfig, data.get("scp", {}), "scp")
     lqr = from_mapping(LqrConfig, data.get("lqr", {}), "lqr")
+    wind = None if "wind" not in data else _table(WindConfig, data["wind"], "wind")
     sections = {}
     for key in SECTIONS:
         if key in data:
+            table = _table(dict, data[key], key)
+            if key in WIND_SECTIONS:
+                table = _with_wind(table, wind, key)
             module = section_module(key)
-            cfg = from_mapping(module.CONFIG, data[key], key)
+            cfg = from_mapping(module.CONFIG, table, key)
             module.validate(cfg, scenario)
             sections[key] = cfg
-    return Study(name=name, scenario=scenario, scp=scp, lqr=lqr, sections=sections, source=source)
+    return Study(
+        name=name, scenario=scenario, scp=scp, lqr=lqr, wind=wind, sections=sections, source=source
+    )
+
+
+def _table(cls: type, value: Any, key: str) -> Any:
+    """`value` as the table `key` of a study: a dict, or the config `cls` built from it."""
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{key}: expected a table, got {type(value).__name__}")
+    return dict(value) if cls is dict else from_mapping(cls, value, key)
+
+
+def _with_wind(table: dict, wind: WindConfig | None, key: str) -> dict:
+    """A wind-reading section's table with the `[wind]` table's bound and axes filled in."""
+    for name in WIND_FIELDS.values():
+        if name in table:
+            raise ConfigError(
+                f"{key}.{name}: the wind is set once, in the [wind] table (w_max, axes)"
+            )
+    if wind is None:
+        raise ConfigError(f"wind: missing table (w_max, axes); the [{key}] table needs it")
+    return {**table, **{f: getattr(wind, w) for w, f in WIND_FIELDS.items()}}
 
 
 def load_study(path: Path) -> Study:
@@ -168,7 +212,11 @@ def _json_default(obj: Any) -> Any:
 
 
 class StudyFailed(RuntimeError):
-    """A study could not complete; nothing was written to its result folder."""
+    """A study could not complete; its partial output went to `<name>.failed/`, if anywhere."""
+
+
+MANIFEST = "manifest.json"  # marks a complete result folder
+FAILURE = "FAILED.json"  # marks a failed study's partial output
 
 
 def run_study(study: Study, results_root: Path, options: RunOptions | None = None) -> Path:
@@ -176,80 +224,187 @@ def run_study(study: Study, results_root: Path, options: RunOptions | None = Non
     A section module's optional `prepare(cfg, options)` (a context manager: an executor, say)
     is entered before any work, so a resource that cannot be had fails the run at once."""
     options = options or RunOptions()
+    check_study_name(study.name)
+    results_root = Path(results_root)
+    check_replaceable(results_root / study.name, study.name, MANIFEST)
     with contextlib.ExitStack() as stack:
         resources = {}
         for key, cfg in study.sections.items():
             prepare = getattr(section_module(key), "prepare", None)
             if prepare is not None:
                 resources[key] = stack.enter_context(prepare(cfg, options))
-        return _run(study, Path(results_root), options, resources)
+        return _run(study, results_root, options, resources)
+
+
+_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}")
+
+
+def check_study_name(name: str) -> None:
+    """A study name is a plain folder name: letters, digits, '_', '-', '.', not starting with
+    '.' or '-' (so never '.', '..', a path or an absolute path)."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name) or name.startswith("-"):
+        raise ConfigError(
+            f"name: {name!r} is not a plain folder name (letters, digits, '_', '-', '.'; "
+            "at most 100 characters, not starting with '.' or '-')"
+        )
+
+
+def check_replaceable(folder: Path, name: str, marker: str) -> None:
+    """Raise ConfigError unless `folder` is absent or is a jaxscp folder of study `name` (it
+    holds `marker`, a JSON file naming the study): jaxscp never removes what it did not write."""
+    if not folder.exists() and not folder.is_symlink():
+        return
+    try:
+        owner = json.loads((folder / marker).read_text()).get("study")
+    except (OSError, ValueError, AttributeError):
+        owner = None
+    if folder.is_symlink() or not folder.is_dir() or owner != name:
+        raise ConfigError(
+            f"{folder}: exists and is not a jaxscp folder of study {name!r} (no {marker} naming "
+            "it); jaxscp will not replace it: move it away or choose another --results"
+        )
+
+
+def _make_temporary(results_root: Path, name: str) -> Path:
+    """A fresh temporary folder in `results_root` with the usual (umask) permissions."""
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=results_root))
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)
+    return tmp
+
+
+def _replace(tmp: Path, final: Path, name: str, marker: str) -> None:
+    """Move `tmp` to `final`; a previous `final` (checked to be ours) is moved aside first and
+    removed only once the new folder is in place."""
+    check_replaceable(final, name, marker)
+    old = None
+    if final.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".old-{name}-", dir=final.parent))
+        os.replace(final, old / name)
+    os.replace(tmp, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _keep_failed(tmp: Path, results_root: Path, name: str, err: Exception) -> Path | None:
+    """Keep a failed study's partial output as `<name>.failed/` with FAILED.json naming the
+    cause; None (and the output dropped) where a folder of that name is not ours."""
+    failed = results_root / f"{name}.failed"
+    cause = str(err) or type(err).__name__
+    write_json(tmp / FAILURE, {"study": name, "failed": True, "cause": cause})
+    try:
+        _replace(tmp, failed, name, FAILURE)
+    except (ConfigError, OSError) as why:
+        log.warning("%s: partial output not kept (%s)", name, why)
+        return None
+    return failed
 
 
 def _run(study: Study, results_root: Path, options: RunOptions, resources: dict) -> Path:
+    results_root.mkdir(parents=True, exist_ok=True)
+    tmp = _make_temporary(results_root, study.name)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            manifest = _write_results(study, tmp, options, resources)
+        manifest["warnings"] = summarise_warnings(caught)
+        write_json(tmp / MANIFEST, manifest)
+        final = results_root / study.name
+        _replace(tmp, final, study.name, MANIFEST)
+        return final
+    except Exception as err:
+        kept = _keep_failed(tmp, results_root, study.name, err) if tmp.exists() else None
+        if kept is not None:
+            log.info("%s: partial output of the failed run kept in %s", study.name, kept)
+        raise
+    finally:  # an interrupt (KeyboardInterrupt, the CLI's SIGTERM) leaves nothing behind
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def summarise_warnings(caught: list[warnings.WarningMessage]) -> list[dict[str, Any]]:
+    """Python warnings raised during a run (solver accuracy notes, say), counted by message,
+    and logged once each."""
+    counts: dict[tuple[str, str], int] = {}
+    for w in caught:
+        key = (w.category.__name__, str(w.message).strip().splitlines()[0])
+        counts[key] = counts.get(key, 0) + 1
+    for (category, message), n in counts.items():
+        log.warning("warning (%d x, %s): %s", n, category, message)
+    return [{"category": c, "message": m, "count": n} for (c, m), n in counts.items()]
+
+
+def _write_results(study: Study, tmp: Path, options: RunOptions, resources: dict) -> dict:
+    """Every part of the study written into `tmp`; returns the manifest."""
     from jaxscp import plotting  # matplotlib only when a study actually runs
     from jaxscp.metrics import plan_metrics
 
-    results_root.mkdir(parents=True, exist_ok=True)
-    final = results_root / study.name
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{study.name}-", dir=results_root))
-    try:
-        t_start = time.perf_counter()
-        engine = ScpEngine(study.scenario, study.scp)
-        segment = nominal_segment(study.scenario)
+    t_start = time.perf_counter()
+    engine = ScpEngine(study.scenario, study.scp)
+    segment = nominal_segment(study.scenario)
+    t0 = time.perf_counter()
+    engine.subproblem_for(segment)
+    build_s = time.perf_counter() - t0
+    result = engine.solve(segment)
+    result.history_frame().to_csv(tmp / "scp_history.csv", index=False, float_format="%.10g")
+    if not result.converged:
+        hint = obstacle_hint(study.scenario, study.scp.clearance_buffer)
+        raise StudyFailed(f"nominal SCP: {result.message}{hint}")
+    nominal = result.trajectory
+    log.info(
+        "nominal: %s in %d iterations, %.3f s", result.status, len(result.history), result.solve_s
+    )
+    nominal.to_csv(tmp / "nominal.csv")
+    (tmp / "figures").mkdir()
+    plotting.nominal_figures(study.scenario, nominal, tmp / "figures")
+    ctx = StudyContext(
+        study=study,
+        nominal=nominal,
+        nominal_result=result,
+        engine=engine,
+        out_dir=tmp,
+        options=options,
+        resources=resources,
+    )
+    sections_manifest = {}
+    for key, cfg in study.sections.items():
         t0 = time.perf_counter()
-        engine.subproblem_for(segment)
-        build_s = time.perf_counter() - t0
-        result = engine.solve(segment)
-        if not result.converged:
-            raise StudyFailed(f"nominal SCP: {result.message}")
-        nominal = result.trajectory
-        log.info(
-            "nominal: %s in %d iterations, %.3f s",
-            result.status,
-            len(result.history),
-            result.solve_s,
-        )
-        nominal.to_csv(tmp / "nominal.csv")
-        result.history_frame().to_csv(tmp / "scp_history.csv", index=False, float_format="%.10g")
-        (tmp / "figures").mkdir()
-        plotting.nominal_figures(study.scenario, nominal, tmp / "figures")
-        ctx = StudyContext(
-            study=study,
-            nominal=nominal,
-            nominal_result=result,
-            engine=engine,
-            out_dir=tmp,
-            options=options,
-            resources=resources,
-        )
-        sections_manifest = {}
-        for key, cfg in study.sections.items():
-            t0 = time.perf_counter()
-            entry = section_module(key).run(ctx, cfg)
-            sections_manifest[key] = {**(entry or {}), "wall_s": time.perf_counter() - t0}
-        iterations = len(result.history)
-        manifest = {
-            "study": study.name,
-            "source": str(study.source) if study.source else None,
-            "configuration": study.to_mapping(),
-            "versions": package_versions(),
-            "solver": study.scp.solver,
-            "nominal": {
-                "status": result.status,
-                "iterations": iterations,
-                "build_s": build_s,
-                "solve_s": result.solve_s,
-                "per_iteration_s": result.solve_s / iterations,
-                "metrics": plan_metrics(study.scenario, nominal).to_dict(),
-            },
-            "sections": sections_manifest,
-            "wall_s": time.perf_counter() - t_start,
-        }
-        write_json(tmp / "manifest.json", manifest)
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-        return final
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        entry = section_module(key).run(ctx, cfg)
+        sections_manifest[key] = {**(entry or {}), "wall_s": time.perf_counter() - t0}
+    iterations = len(result.history)
+    return {
+        "study": study.name,
+        "source": str(study.source) if study.source else None,
+        "configuration": study.to_mapping(),
+        "versions": package_versions(),
+        "solver": study.scp.solver,
+        "nominal": {
+            "status": result.status,
+            "iterations": iterations,
+            "build_s": build_s,
+            "solve_s": result.solve_s,
+            "per_iteration_s": result.solve_s / iterations,
+            "metrics": plan_metrics(study.scenario, nominal).to_dict(),
+        },
+        "sections": sections_manifest,
+        "wall_s": time.perf_counter() - t_start,
+    }
+
+
+def obstacle_hint(scenario: Scenario, margin: float) -> str:
+    """A note naming the obstacles that overlap once every radius grows by `margin` (m), for
+    the message of a failed solve ('' when none do)."""
+    pairs = []
+    c, r = scenario.centers, scenario.radii + margin
+    for i in range(len(r)):
+        for j in range(i + 1, len(r)):
+            d = float(np.linalg.norm(c[i] - c[j]))
+            if d < r[i] + r[j]:
+                pairs.append(
+                    f"obstacles[{i}] and [{j}] ({d:.3g} m apart, radii {r[i]:.3g} + {r[j]:.3g} m)"
+                )
+    if not pairs:
+        return ""
+    grown = f" grown by {margin:g} m" if margin else ""
+    return f"; note: overlapping obstacles{grown}: {', '.join(pairs)}"

@@ -15,6 +15,9 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from jaxscp.config import AXES as AXES
+from jaxscp.config import check_wind_axes as check_wind_axes
+
 WIND_CLASSES = (
     "constant",  # one vector for the whole flight
     "piecewise_interval",  # a new vector every interval
@@ -25,7 +28,6 @@ WIND_CLASSES = (
     "one_minus_cos",  # one gust a (1 - cos(2 pi (t - t0) / T)) / 2, T in [0.5, 3] s
 )
 PER_INTERVAL = ("constant", "piecewise_interval")  # classes held over whole intervals (P = 1)
-AXES = {"x": 0, "y": 1, "z": 2}
 
 
 def check_axes(axes: tuple[int, ...], field: str = "axes") -> None:

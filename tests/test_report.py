@@ -20,8 +20,9 @@ def summary(**kw):
         n=100,
         collisions=3,
         collision_rate=0.03,
-        collision_ci_low=0.00622,
-        collision_ci_high=0.0852,
+        collision_cp95_two_sided_low=0.00622,
+        collision_cp95_two_sided_high=0.0852,
+        collision_cp95_one_sided_high=0.0757,
         fuel_mean=199.123,
         fuel_p95=201.0,
         terminal_error_p95=0.5,
@@ -39,15 +40,19 @@ def test_montecarlo_row_formats_and_missing_values():
         "lqr",
         "constant",
         "100",
-        "3 (0.030, 0.006–0.085)",
+        "3 (0.030, 0.006–0.085; ≤ 7.6e-02)",
         "199.12 / 201.00",
         "0.500",
         "-0.250 / -0.300",
     ]
     assert cells[7:] == ["—", "— / —", "—"]  # no funnel, no adversarial search, no solver
-    funnel = summary(escapes=0, escape_ci_high=3.7e-4, ratio_max=0.96, solver_flagged=2)
+    funnel = summary(escapes=0, escape_cp95_one_sided_high=3.0e-4, ratio_max=0.96, solver_flagged=2)
     cells = report.montecarlo_table(funnel).splitlines()[2].strip("|").split("|")
-    assert cells[7].strip() == "0 (≤ 3.7e-04), 0.9600" and cells[9].strip() == "2"
+    assert cells[7].strip() == "0 (≤ 3.0e-04), 0.9600" and cells[9].strip() == "2"
+    outside = summary(escapes=9, escape_cp95_one_sided_high=0.1, ratio_max=2.0)
+    outside["certificate_covers"] = False
+    cells = report.montecarlo_table(outside).splitlines()[2].strip("|").split("|")
+    assert cells[7].strip() == "9 (≤ 1.0e-01), 2.0000, not covered by the certificate"
 
 
 def strategy_row(**kw):
@@ -61,7 +66,6 @@ def strategy_row(**kw):
         collided=True,
         terminal_error=1.01045,
         max_thrust=10.3815,
-        wall_s=0.0140816,
     )
     row.update(kw)
     return row
@@ -78,15 +82,13 @@ def test_strategies_row_formats_and_thesis_column():
         collided=False,
         terminal_error=0.0,
         max_thrust=3.0,
-        wall_s=1.0,
     )
     frame = pd.DataFrame([strategy_row(), other])
     lines = report.strategies_table(frame, report.THESIS_FUEL_VIOLATION).splitlines()
     assert lines[2] == (
-        "| lqr | 198.90 | 79.55 | 1.150 | -0.595 / -0.735 | yes | 1.010 | 10.38 | 0.01 "
-        "| 214.04 / 2.99 |"
+        "| lqr | 198.90 | 79.55 | 1.150 | -0.595 / -0.735 | yes | 1.010 | 10.38 | 214.04 / 2.99 |"
     )
-    assert lines[3].endswith("| no | 0.000 | 3.00 | 1.00 | — |")  # not in the thesis
+    assert lines[3].endswith("| no | 0.000 | 3.00 | — |")  # not in the thesis
     assert "thesis" not in report.strategies_table(frame).splitlines()[0]
 
 

@@ -6,6 +6,7 @@ from jaxscp.montecarlo.stats import (
     ESCAPE_TOL,
     SUMMARY_COLUMNS,
     clopper_pearson,
+    clopper_pearson_upper,
     summary_row,
     summary_table,
 )
@@ -28,6 +29,22 @@ def test_clopper_pearson_zero_of_n_rule_of_three():
         clopper_pearson(3, 0)
 
 
+@pytest.mark.parametrize("k,n", [(0, 10), (1, 10), (9, 10), (3, 1000), (0, 10**7)])
+def test_one_sided_upper_bound_is_the_beta_quantile(k, n):
+    # P(K <= k | p = bound) = 0.05: the binomial tail at the bound is exactly 1 - confidence
+    bound = clopper_pearson_upper(k, n)
+    assert scipy.stats.binom.cdf(k, n, bound) == pytest.approx(0.05, rel=1e-8)
+    assert clopper_pearson(k, n)[1] > bound  # the two-sided end spends only 2.5 % above
+
+
+def test_one_sided_zero_failures_in_ten_million():
+    # what a zero-failure row cites: 1 - 0.05^(1/n), 3.0e-7 at 1e7
+    bound = clopper_pearson_upper(0, 10**7)
+    assert bound == pytest.approx(1 - 0.05 ** (1e-7), rel=1e-9)
+    assert f"{bound:.1e}" == "3.0e-07"
+    assert clopper_pearson_upper(10, 10) == 1.0
+
+
 def test_summary_row_values():
     n = 200
     rng = np.random.default_rng(0)
@@ -48,7 +65,13 @@ def test_summary_row_values():
     assert row["min_clearance_p05"] == pytest.approx(np.quantile(clear, 0.05))
     assert row["saturation_rate"] == 0.25
     assert row["escapes"] == 3
-    assert row["escape_ci_high"] == pytest.approx(clopper_pearson(3, n)[1])
+    assert row["escape_cp95_two_sided_high"] == pytest.approx(clopper_pearson(3, n)[1])
+    assert row["escape_cp95_one_sided_high"] == pytest.approx(clopper_pearson_upper(3, n))
+    low, high = clopper_pearson(row["collisions"], n)
+    assert (row["collision_cp95_two_sided_low"], row["collision_cp95_two_sided_high"]) == (
+        low,
+        high,
+    )
     assert row["ratio_max"] == 1.2
     table = summary_table([row, summary_row("lqr", "constant", "drift", 1.0, m, funnel=False)])
     assert tuple(table.columns) == SUMMARY_COLUMNS

@@ -34,7 +34,7 @@ def validate(cfg: FunnelConfig, scenario: Scenario) -> None:
 
 def run(ctx: Any, cfg: FunnelConfig) -> dict[str, Any]:
     """Synthesise and certify the funnel around the (margin) nominal; write its files."""
-    from jaxscp.study import StudyFailed, nominal_segment
+    from jaxscp.study import StudyFailed, nominal_segment, obstacle_hint
 
     scenario = ctx.study.scenario
     nominal = ctx.nominal
@@ -42,7 +42,11 @@ def run(ctx: Any, cfg: FunnelConfig) -> dict[str, Any]:
         segment = dataclasses.replace(nominal_segment(scenario), radius_margin=cfg.nominal_margin)
         result = ctx.engine.solve(segment)
         if not result.converged:
-            raise StudyFailed(f"funnel: margin nominal SCP: {result.message}")
+            hint = obstacle_hint(scenario, cfg.nominal_margin + ctx.study.scp.clearance_buffer)
+            raise StudyFailed(
+                f"funnel: margin nominal SCP (radii + {cfg.nominal_margin:g} m): "
+                f"{result.message}{hint}"
+            )
         nominal = result.trajectory
     u_nom = np.asarray(nominal.u, dtype=float)
     x_nom = propagate_nominal(scenario, np.array(scenario.x_init), u_nom)

@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import time
+import zlib
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,11 +33,11 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from jaxscp.config import ConfigError, Scenario
+from jaxscp.config import W_MAX_LIMIT, ConfigError, Scenario, axis_indices, check_wind_axes
 from jaxscp.executor import check_address, open_executor
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import adversarial, receding, rollout, stats, tracking
-from jaxscp.wind import AXES, WIND_CLASSES, WindSpec, sample_wind
+from jaxscp.wind import PER_INTERVAL, WIND_CLASSES, WindSpec, sample_wind
 
 log = logging.getLogger("jaxscp")
 
@@ -82,8 +84,10 @@ class MonteCarloConfig:
         for name in ("adversarial_starts", "adversarial_steps", "figure_samples", "workers"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
-        if not self.w_max >= 0:
-            raise ConfigError(f"w_max: must be >= 0, got {self.w_max}")
+        if not 0 <= self.w_max <= W_MAX_LIMIT:
+            raise ConfigError(
+                f"w_max: must lie in [0, {W_MAX_LIMIT:g}] (m/s or m/s^2), got {self.w_max}"
+            )
         if not 0 <= self.tracking_margin < float("inf"):
             raise ConfigError(
                 f"tracking_margin: must be finite and >= 0, got {self.tracking_margin}"
@@ -117,9 +121,10 @@ class MonteCarloConfig:
                 )
         if len(set(self.wind_classes)) != len(self.wind_classes):
             raise ConfigError("wind_classes: names must be unique")
-        axes = self.wind_axes
-        if not axes or any(a not in AXES for a in axes) or len(set(axes)) != len(axes):
-            raise ConfigError(f"wind_axes: must be distinct letters of 'xyz', got {axes!r}")
+        try:
+            check_wind_axes(self.wind_axes)
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
         for name in ("extreme_fraction", "boundary_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"{name}: must lie in [0, 1]")
@@ -141,7 +146,7 @@ class MonteCarloConfig:
 
     @property
     def axes(self) -> tuple[int, ...]:
-        return tuple(sorted(AXES[a] for a in self.wind_axes))
+        return axis_indices(self.wind_axes)
 
     def wind_spec(self, scenario: Scenario) -> WindSpec:
         return WindSpec(
@@ -157,14 +162,60 @@ class MonteCarloConfig:
 CONFIG = MonteCarloConfig
 
 
+def named_key(seed: int, *names: str) -> jax.Array:
+    """A PRNG key derived from the seed and names alone (CRC-32 of each name folded in), so a
+    stream does not move when another class or strategy is added to a study."""
+    key = jax.random.key(seed)
+    for name in names:
+        key = jax.random.fold_in(key, zlib.crc32(name.encode()))
+    return key
+
+
 def class_key(cfg: MonteCarloConfig, wind_class: str) -> jax.Array:
     """The key of a wind class's samples: sample i is drawn from fold_in(class_key, i), so every
-    strategy (and every run with the same seed) meets the same winds."""
-    return jax.random.fold_in(jax.random.key(cfg.seed), WIND_CLASSES.index(wind_class))
+    strategy (and every run with the same seed) meets the same winds, whatever other classes
+    the study has."""
+    return named_key(cfg.seed, "wind", wind_class)
+
+
+def certificate_covers(funnel: rollout.Funnel, channel: str, wind_class: str, w_max: float) -> bool:
+    """Whether the funnel's certificate speaks of `wind_class` winds bounded by `w_max`: a
+    'varying' certificate covers every class, and so does one in the drift channel (there the
+    displacement is the wind's integral, the same set either way); a 'zoh' certificate in the
+    force channel covers only the classes held over whole intervals."""
+    if w_max > funnel.w_max * (1 + 1e-12):
+        return False
+    return funnel.wind_class == "varying" or channel == "drift" or wind_class in PER_INTERVAL
+
+
+# Bytes held per sample, strategy and wind class until the summary is written: the per-sample
+# metrics (about 15 eight-byte columns) and their copy into the table.
+BYTES_PER_SAMPLE = 240
+
+
+def memory_estimate(cfg: MonteCarloConfig) -> int:
+    """Bytes of per-sample results the section holds at its peak (an estimate)."""
+    rows = len(cfg.strategies) + ("funnel" in cfg.strategies)  # + the funnel check
+    return BYTES_PER_SAMPLE * max(cfg.samples, cfg.funnel_samples) * len(cfg.wind_classes) * rows
+
+
+def physical_memory() -> int | None:
+    """This machine's memory in bytes, where the OS says."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
 
 
 def validate(cfg: MonteCarloConfig, scenario: Scenario) -> None:
-    """Cross-checks against the scenario before any work."""
+    """Cross-checks against the scenario and this machine before any work."""
+    need, have = memory_estimate(cfg), physical_memory()
+    if have is not None and need > have / 2:
+        raise ConfigError(
+            f"montecarlo.samples: {cfg.samples} samples x {len(cfg.wind_classes)} wind classes "
+            f"x {len(cfg.strategies)} strategies keep about {need / 2**30:.3g} GiB of per-sample "
+            f"results, more than half of this machine's {have / 2**30:.3g} GiB; use fewer samples"
+        )
     if cfg.funnel_file is not None:
         rollout.load_funnel(Path(cfg.funnel_file), scenario, "montecarlo.funnel_file")
     if cfg.dtype == "float64" and not jax.config.jax_enable_x64:
@@ -232,7 +283,6 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
         else:
             flights[name] = (nominal_ref, policy, False)
     spec = cfg.wind_spec(scenario)
-    key = jax.random.key(cfg.seed)
     timings: dict[str, float] = {}
     rollouts = 0
     rows, sample_frames, per_class = [], [], {}
@@ -364,6 +414,10 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
             row = stats.summary_row(
                 name, wind_class, scenario.wind_channel, cfg.w_max, m, name == "funnel"
             )
+            if name == "funnel":
+                row["certificate_covers"] = certificate_covers(
+                    funnel, scenario.wind_channel, wind_class, cfg.w_max
+                )
             if solver_strategies:
                 row.update(tracking.flag_columns(m if name in solver_strategies else None))
             rows.append(row)
@@ -389,7 +443,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
         q0 = jnp.asarray(funnel.Q[0], dtype)
         for wind_class in cfg.wind_classes:
             wind_key = class_key(cfg, wind_class)
-            eta_key = jax.random.fold_in(key, 1000 + WIND_CLASSES.index(wind_class))
+            eta_key = named_key(cfg.seed, "funnel_check", wind_class)
 
             def batch(idx, wind_key=wind_key, eta_key=eta_key, wind_class=wind_class):
                 idx = jnp.asarray(idx)
@@ -409,11 +463,24 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                 f"funnel check {wind_class}",
             )["funnel_check"]
             rollouts += cfg.funnel_samples
-            rows.append(
-                stats.summary_row(
-                    "funnel_check", wind_class, scenario.wind_channel, check_spec.w_max, m, True
-                )
+            row = stats.summary_row(
+                "funnel_check", wind_class, scenario.wind_channel, check_spec.w_max, m, True
             )
+            row["certificate_covers"] = certificate_covers(
+                funnel, scenario.wind_channel, wind_class, check_spec.w_max
+            )
+            if not row["certificate_covers"]:
+                log.warning(
+                    "montecarlo: funnel check under %s wind lies outside the certificate's "
+                    "assumptions (certified for %s wind up to %.4g in the %s channel): its "
+                    "%d escapes are not certificate failures",
+                    wind_class,
+                    funnel.wind_class,
+                    funnel.w_max,
+                    scenario.wind_channel,
+                    row["escapes"],
+                )
+            rows.append(row)
             sample_frames.append(_samples_frame("funnel_check", wind_class, m))
             per_class.setdefault(wind_class, {})["funnel_check"] = m
         timings["funnel_check_s"] = time.perf_counter() - t0
@@ -421,9 +488,8 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     worst = {}
     if cfg.adversarial_starts and cfg.adversarial_steps:
-        adv_key = jax.random.fold_in(key, 2000)
-        for i, (name, (ref, policy, with_ratio)) in enumerate(flights.items()):
-            k = jax.random.fold_in(adv_key, i)
+        for name, (ref, policy, with_ratio) in flights.items():
+            k = named_key(cfg.seed, "adversarial", name)
             worst[name] = {
                 "penetration": adversarial.search(
                     plant,
@@ -467,7 +533,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     figures = ctx.out_dir / "figures"
     figures.mkdir(exist_ok=True)
-    _figures(ctx, cfg, plant, flights, spec, key, per_class, worst, figures, tracking_paths)
+    _figures(ctx, cfg, plant, flights, spec, per_class, worst, figures, tracking_paths)
     timings["figures_s"] = time.perf_counter() - t0
     ctx.shared["montecarlo_summary"] = table
     linear_s = timings["sampled_s"] + timings.get("funnel_check_s", 0.0)
@@ -545,7 +611,7 @@ def _samples_frame(strategy: str, wind_class: str, m: dict[str, np.ndarray]) -> 
 
 
 def _figures(
-    ctx, cfg, plant, flights, spec, key, per_class, worst, folder: Path, tracking_paths=None
+    ctx, cfg, plant, flights, spec, per_class, worst, folder: Path, tracking_paths=None
 ) -> None:
     """flights_<strategy>.png, min_clearance.png and, with a funnel, containment_ratio.png.
     `tracking_paths`: positions (n, N S + 1, 3) of the first flights of each tracking strategy
@@ -596,7 +662,7 @@ def _figures(
         n = max(n, 1)
         q0 = ref.q_inv[0]
         eta = rollout.boundary_deviations(
-            jax.random.fold_in(key, 3000), jnp.arange(n), jnp.linalg.inv(q0), ref.c[0], 1.0
+            named_key(cfg.seed, "figure"), jnp.arange(n), jnp.linalg.inv(q0), ref.c[0], 1.0
         )
         fig, ax = plt.subplots(figsize=(8, 4))
         w = worst.get("funnel", {}).get("ratio")

@@ -1,4 +1,8 @@
-"""Aggregates of per-sample metrics: Clopper-Pearson intervals, quantiles, the summary table."""
+"""Aggregates of per-sample metrics: Clopper-Pearson intervals, quantiles, the summary table.
+
+Interval columns say what they are: `*_cp95_two_sided_low/high` is the two-sided 95 %
+Clopper-Pearson interval, `*_cp95_one_sided_high` the one-sided 95 % upper bound (what a row
+with no failures cites)."""
 
 from __future__ import annotations
 
@@ -16,8 +20,9 @@ SUMMARY_COLUMNS = (
     "n",
     "collisions",
     "collision_rate",
-    "collision_ci_low",
-    "collision_ci_high",
+    "collision_cp95_two_sided_low",
+    "collision_cp95_two_sided_high",
+    "collision_cp95_one_sided_high",
     "fuel_mean",
     "fuel_p50",
     "fuel_p95",
@@ -29,8 +34,10 @@ SUMMARY_COLUMNS = (
     "min_clearance_p05",
     "min_clearance_min",
     "saturation_rate",
+    "certificate_covers",
     "escapes",
-    "escape_ci_high",
+    "escape_cp95_two_sided_high",
+    "escape_cp95_one_sided_high",
     "ratio_max",
     "adversarial_min_clearance",
     "adversarial_ratio_max",
@@ -48,6 +55,14 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
     low = 0.0 if k == 0 else float(scipy.special.betaincinv(k, n - k + 1, a))
     high = 1.0 if k == n else float(scipy.special.betaincinv(k + 1, n - k, 1.0 - a))
     return low, high
+
+
+def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided Clopper-Pearson upper bound for k successes in n trials: P(rate <= bound) >=
+    confidence (for k = 0, 1 - (1 - confidence)^(1/n), about 3.0/n at 95 %)."""
+    if n <= 0 or not 0 <= k <= n:
+        raise ValueError(f"need 0 <= k <= n and n > 0, got k={k}, n={n}")
+    return 1.0 if k == n else float(scipy.special.betaincinv(k + 1, n - k, confidence))
 
 
 def summary_row(
@@ -72,8 +87,9 @@ def summary_row(
         n=n,
         collisions=hits,
         collision_rate=hits / n,
-        collision_ci_low=low,
-        collision_ci_high=high,
+        collision_cp95_two_sided_low=low,
+        collision_cp95_two_sided_high=high,
+        collision_cp95_one_sided_high=clopper_pearson_upper(hits, n),
         fuel_mean=float(np.mean(m["fuel"])),
         fuel_p50=float(np.quantile(m["fuel"], 0.5)),
         fuel_p95=float(np.quantile(m["fuel"], 0.95)),
@@ -85,8 +101,10 @@ def summary_row(
         min_clearance_p05=float(np.quantile(clear, 0.05)),
         min_clearance_min=float(np.min(clear)),
         saturation_rate=float(np.mean(m["saturated"])),
+        certificate_covers=None,
         escapes=np.nan,
-        escape_ci_high=np.nan,
+        escape_cp95_two_sided_high=np.nan,
+        escape_cp95_one_sided_high=np.nan,
         ratio_max=np.nan,
         adversarial_min_clearance=np.nan,
         adversarial_ratio_max=np.nan,
@@ -96,7 +114,8 @@ def summary_row(
         escapes = int(np.sum(ratio > 1.0 + ESCAPE_TOL))
         row.update(
             escapes=escapes,
-            escape_ci_high=clopper_pearson(escapes, n)[1],
+            escape_cp95_two_sided_high=clopper_pearson(escapes, n)[1],
+            escape_cp95_one_sided_high=clopper_pearson_upper(escapes, n),
             ratio_max=float(np.max(ratio)),
         )
     return row
@@ -105,4 +124,5 @@ def summary_row(
 def summary_table(rows: list[dict[str, object]]) -> pd.DataFrame:
     """The summary table with the columns in their fixed order."""
     frame = pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
-    return frame.astype({"n": int, "collisions": int, "escapes": "Int64"})
+    types = {"n": int, "collisions": int, "escapes": "Int64", "certificate_covers": "boolean"}
+    return frame.astype(types)

@@ -40,9 +40,8 @@ ROW_COLUMNS = (
     "terminal_error",
     "max_thrust",
     "saturated",
-    "wall_s",
     "status",
-)
+)  # timings are not results: wall seconds per strategy go to manifest.json
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -127,7 +126,6 @@ def flight_row(name: str, wind_label: str, flight: Flight, scenario: Scenario) -
         "wind": wind_label,
         **m,
         "saturated": flight.saturated,
-        "wall_s": flight.wall_s,
         "status": flight.status,
     }
 
@@ -186,6 +184,6 @@ def run(ctx: Any, cfg: StrategiesConfig) -> dict:
     failures = {r["strategy"]: r["status"] for r in rows if r["status"] != "ok"}
     return {
         "wind": wind_label,
-        "wall_s_per_strategy": {r["strategy"]: r["wall_s"] for r in rows},
+        "wall_s_per_strategy": {name: f.wall_s for name, f in flights.items()},
         "failures": failures,
     }
