@@ -428,7 +428,8 @@ def test_section_funnel_file(paper, nominal, tmp_path):
     frame = pd.read_csv(tmp_path / "out" / "summary.csv")
     assert list(frame["strategy"]) == ["lqr", "funnel", "funnel_check"]
     check = frame.iloc[2]
-    assert check["n"] == 256 and check["escapes"] == 0 and check["escape_ci_high"] < 0.02
+    assert check["n"] == 256 and check["escapes"] == 0
+    assert check["escape_cp95_two_sided_high"] < 0.02 and check["certificate_covers"]
     assert check["ratio_max"] <= 1 + 1e-9 and check["adversarial_ratio_max"] <= 1 + 1e-6
     assert np.isnan(frame.iloc[0]["escapes"]) and np.isfinite(
         frame.iloc[0]["adversarial_min_clearance"]
@@ -446,7 +447,7 @@ def test_section_funnel_file(paper, nominal, tmp_path):
     "change,message",
     [
         (dict(samples=0), "montecarlo.samples: must be >= 1"),
-        (dict(w_max=-1.0), "montecarlo.w_max: must be >= 0"),
+        (dict(w_max=-1.0), "montecarlo.w_max: must lie in"),
         (dict(w_max=float("nan")), "montecarlo.w_max: must be finite"),
         (dict(wind_classes=["hurricane"]), "unknown wind class 'hurricane'"),
         (dict(strategies=["lqr", "pid"]), "unknown strategy 'pid'"),
