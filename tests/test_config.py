@@ -1,4 +1,4 @@
-"""Configuration: the paper preset against DESIGN.md section 2, strict loading, validation
+"""Configuration: the paper preset against the thesis (section 6.1), strict loading, validation
 messages that name the field, and the JSON round trip."""
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from jaxscp.study import study_from_mapping
 
 
 def test_paper_preset_has_the_thesis_values():
-    """DESIGN.md section 2 (thesis 6.1)."""
+    """The thesis's scenario, section 6.1."""
     s = preset("paper")
     assert s.mass == 1.0
     assert s.gravity == (0.0, 0.0, -9.81)
