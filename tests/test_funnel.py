@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pandas as pd
@@ -24,6 +25,8 @@ from jaxscp.funnel.synthesis import (
     disturbance_channels,
     line_search,
     propagate_nominal,
+    synthesize,
+    wind_basis,
 )
 from jaxscp.funnel.thesis_variant import thesis_funnel
 
@@ -31,16 +34,21 @@ MARGIN = 1.0  # m, the funnel's nominal is planned with radii + 1 m (as studies/
 LAM = 0.3455  # one lambda of the study's grid, so the fixture costs one SDP solve
 
 
-@pytest.fixture(scope="module")
-def margin_nominal(paper):
+def _nominal(paper, margin):
+    """(x_nom, u_nom) of the paper nominal planned with radii + margin."""
     from jaxscp.scp import ScpEngine
     from jaxscp.study import nominal_segment
 
-    segment = dataclasses.replace(nominal_segment(paper.scenario), radius_margin=MARGIN)
+    segment = dataclasses.replace(nominal_segment(paper.scenario), radius_margin=margin)
     result = ScpEngine(paper.scenario, paper.scp).solve(segment)
     assert result.converged, result.message
     u = np.asarray(result.trajectory.u)
     return propagate_nominal(paper.scenario, np.array(paper.scenario.x_init), u), u
+
+
+@pytest.fixture(scope="module")
+def margin_nominal(paper):
+    return _nominal(paper, MARGIN)
 
 
 @pytest.fixture(scope="module")
@@ -260,11 +268,30 @@ def test_force_channels_cover_varying_wind(paper):
 
 @pytest.mark.parametrize(
     ("key", "value"),
-    [("alpha", 1.0), ("alpha", 0.0), ("lambda_grid", 0), ("w_max", -1.0), ("objective", "x")],
+    [
+        ("alpha", 1.0),
+        ("alpha", 0.0),
+        ("lambda_grid", 0),
+        ("w_max", -1.0),
+        ("objective", "x"),
+        ("wind_axes", ""),
+        ("wind_axes", "yy"),
+        ("wind_axes", "xw"),
+        ("wind_axes", [[0.0, 1.0, 0.0]]),
+    ],
 )
 def test_config_rejects(key, value):
-    with pytest.raises(ConfigError, match=f"funnel.{key}"):
+    with pytest.raises(ConfigError, match=f"funnel.{key}") as err:
         from_mapping(FunnelConfig, {key: value}, "funnel")
+    assert "\n" not in str(err.value)
+
+
+def test_wind_basis_is_identity_columns_in_axis_order():
+    assert np.array_equal(wind_basis(FunnelConfig()), [[0.0], [1.0], [0.0]])
+    assert np.array_equal(wind_basis(FunnelConfig(wind_axes="zx")), np.eye(3)[:, [0, 2]])
+    assert np.array_equal(wind_basis(FunnelConfig(wind_axes="yzx")), np.eye(3))
+    with pytest.raises(ConfigError, match="wind_axes: must be distinct letters"):
+        FunnelConfig(wind_axes=((0.0, 1.0, 0.0),))
 
 
 def test_study_writes_and_fails_cleanly(paper, tmp_path):
@@ -307,3 +334,101 @@ def test_tube_objective_certifies_tighter(paper, margin_nominal, funnel):
     assert outcome.funnel is not None and outcome.funnel.certified, outcome.reason
     semi = outcome.funnel.to_dataframe()["pos_semi_axis_max"]
     assert semi.iloc[1:].max() < funnel.to_dataframe()["pos_semi_axis_max"].iloc[1:].max()
+
+
+def test_two_axis_wind_certifies_at_the_paper_bound(paper, margin_nominal, rng):
+    """Wind along x and y, w_max = 1: certified without bisection, and sampled initial states
+    on the certified sets' boundaries with winds on the bound never escape."""
+    x, u = margin_nominal
+    cfg = FunnelConfig(wind_axes="xy", constrain_between=0, lambda_grid=2)
+    outcome, _ = synthesize(paper.scenario, x, u, cfg)
+    assert outcome.funnel is not None and outcome.reason == "", outcome.reason
+    funnel = outcome.funnel
+    assert funnel.w_max == 1.0 and funnel.certified and funnel.F.shape == (6, 2)
+    cert = funnel.certificate
+    assert np.max(cert.step_check) <= 1 + 1e-9
+    step = zoh_map(paper.scenario)
+    angle = rng.uniform(0.0, 2 * np.pi, 600)
+    zeta = np.column_stack([np.cos(angle), np.sin(angle)])  # ||zeta|| = 1 in the xy plane
+    for k in range(len(funnel.gains)):
+        Acl = step.A + step.B @ funnel.gains[k]
+        eta = _boundary(rng, funnel.Q[k], cert.levels[k], 600)
+        nxt = eta @ Acl.T + zeta @ funnel.F.T
+        ratio = np.einsum("ni,ij,nj->n", nxt, np.linalg.inv(funnel.Q[k + 1]), nxt)
+        assert np.max(ratio / cert.levels[k + 1]) <= cert.step_check[k] + 1e-9
+
+
+def test_ratio_failure_shows_the_excess(paper, problem, funnel):
+    """A level lowered so that step 0's ratio is 1 + 3e-7 exactly: the message shows it."""
+    cert = funnel.certificate
+    levels = cert.levels.copy()
+    levels[1] *= cert.step_check[0] / (1 + 3e-7)  # the step-0 sup does not depend on s_1
+    bad = certify_solution(
+        paper.scenario,
+        problem.cfg,
+        funnel.x_nom,
+        funnel.u_nom,
+        funnel.Q,
+        funnel.c_solver,
+        funnel.gains,
+        funnel.lam,
+        funnel.w_max,
+        levels=levels,
+    )
+    assert bad.failures == (f"invariance at step 0: ratio {bad.step_check[0]:.10g} > 1 + 1e-09",)
+    shown = float(re.search(r"ratio (\S+) >", bad.failures[0]).group(1))
+    assert shown - 1 == pytest.approx(3e-7, rel=1e-6)
+    assert bad.reason == f"step ratio {shown:.10g} > 1 + 1e-09 at step 0"
+    assert cert.reason == ""
+
+
+def _entries(reason):
+    """The per-bound entries of a synthesis reason: [(w_max, text)]."""
+    tried = reason.split(", tried ", 1)[1]
+    out = []
+    for entry in tried.split("; "):
+        head, text = entry.split(": ", 1)
+        out.append((float(head.removeprefix("w_max=")), text))
+    return out
+
+
+def test_bisection_reason_names_every_bound(paper):
+    """Nominal with radii + 0.6 m and no obstacle LMIs between nodes: w_max = 1 solves but the
+    certificate finds the tube inside an obstacle between nodes; the reason names every bound
+    the bisection tried (those the solve records hold), each with its outcome."""
+    x, u = _nominal(paper, 0.6)
+    cfg = FunnelConfig(constrain_between=0, lambda_grid=1, bisect_steps=2)
+    outcome, problem = synthesize(paper.scenario, x, u, cfg)
+    assert outcome.funnel is not None and outcome.funnel.w_max < 1.0
+    entries = _entries(outcome.reason)
+    bounds = list(dict.fromkeys(r.w_max for r in outcome.solves))  # in the order tried
+    assert [w for w, _ in entries] == bounds and len(bounds) == 1 + cfg.bisect_steps
+    certified = [w for w, text in entries if text.startswith("certified")]
+    assert max(certified) == outcome.funnel.w_max
+    assert f"largest certified bound {outcome.funnel.w_max:.4g}" in outcome.reason
+    assert all(w > outcome.funnel.w_max for w, t in entries if not t.startswith("certified"))
+    # the binding check named for w_max = 1 is the certificate's worst failing clearance
+    text = dict(entries)[1.0]
+    match = re.search(r"clearance (\S+) m < 0 inside interval (\d+)", text)
+    assert text.startswith("not certified") and match, text
+    problem.solve(float(cfg.lambdas()[0]), 1.0)
+    Q, c, gains = problem.solution()
+    cert = certify_solution(paper.scenario, cfg, x, u, Q, c, gains, float(cfg.lambdas()[0]), 1.0)
+    k = int(match.group(2))
+    assert cert.clearance_between[k] == np.min(cert.clearance_between) < 0
+    assert float(match.group(1)) == pytest.approx(cert.clearance_between[k], rel=1e-3)
+
+
+def test_failed_synthesis_names_every_bound(paper, margin_nominal):
+    """Wind far beyond what the funnel can take: every bound of the bisection is named with the
+    solver's status."""
+    x, u = margin_nominal
+    cfg = FunnelConfig(w_max=20.0, constrain_between=0, lambda_grid=1, bisect_steps=2)
+    outcome, _ = synthesize(paper.scenario, x, u, cfg)
+    assert outcome.funnel is None and outcome.reason.startswith("no bound certified")
+    entries = _entries(outcome.reason)
+    assert [w for w, _ in entries] == [20.0, 10.0, 5.0]
+    statuses = {r.w_max: r.status for r in outcome.solves}
+    for w, text in entries:
+        assert text == f"solver CLARABEL status {statuses[w]} for every lambda (1 tried)"
+    assert "\n" not in outcome.reason

@@ -8,7 +8,8 @@ The certificate never trusts the solver: it recomputes the tightened levels
 s_0 = 1/c_0, s_{k+1} = (alpha - lambda) s_k + lambda and checks, with the gains fixed, that
   * sup over eta in {eta' Q_k^-1 eta <= s_k}, d in D of V_{k+1}(eta+) <= s_{k+1} (exact
     S-lemma value of a trust-region maximisation; vertices of D when every channel is 1-D,
-    otherwise the sound S-procedure bound);
+    otherwise the S-procedure bound at its minimising weights, exact when its top eigenvalue
+    there is simple);
   * the position projection s_k Q_k,pp keeps its exact distance from every sphere centre
     >= the radius, at the nodes and at intermediate points of each interval (there the set is
     the image of E_k plus the position part of the wind so far);
@@ -163,19 +164,108 @@ def step_ratio(
             h = sum(sg * H[:, 0] for sg, H in zip(signs, Hs)) if Hs else np.zeros(G.shape[0])
             worst = max(worst, trust_region_max(G, h))
         return worst / s1
-    # S-procedure: ||[G H] x||^2 <= max_i (||.||^2 / mu_i) over blocks, mu on the simplex
-    blocks = [G, *Hs]
-    sizes = [b.shape[1] for b in blocks]
-    MtM = np.hstack(blocks).T @ np.hstack(blocks)
+    blocks = [G, *Hs]  # the S-procedure over the blocks of (u, zeta_1, ...)
+    return sprocedure_bound(blocks, sprocedure_weights(blocks)) / s1
 
-    def bound(theta: np.ndarray) -> float:
-        mu = np.exp(theta - theta.max())
-        mu = mu / mu.sum()
-        d = np.repeat(1.0 / np.sqrt(mu), sizes)
-        return float(np.linalg.eigvalsh(d[:, None] * MtM * d[None, :])[-1])
 
-    res = scipy.optimize.minimize(bound, np.zeros(len(blocks)), method="Nelder-Mead")
-    return min(bound(np.zeros(len(blocks))), float(res.fun)) / s1
+def sprocedure_bound(blocks: list[np.ndarray], mu: np.ndarray) -> float:
+    """Upper bound on sup ||sum_i M_i x_i||^2 over ||x_i|| <= 1, valid for every mu >= 0:
+    sum(mu) lambda_max(sum_i M_i M_i' / mu_i), i.e. lambda_max(D M'M D) with M = [M_1 ...] and
+    D = diag(1 / sqrt(mu_i)) when mu lies on the simplex; inf if mu_i = 0 on a nonzero block."""
+    S = np.zeros((blocks[0].shape[0],) * 2)
+    for M, m in zip(blocks, np.asarray(mu, float)):
+        A = M @ M.T
+        if np.any(A):
+            if not m > 0:
+                return np.inf
+            S += A / m
+    return float(np.linalg.eigvalsh(0.5 * (S + S.T))[-1]) * float(np.sum(mu))
+
+
+def sprocedure_weights(blocks: list[np.ndarray], tol: float = 1e-12) -> np.ndarray:
+    """Simplex weights mu minimising sprocedure_bound(blocks, mu) to `tol` relative (zero blocks
+    get mu_i = 0).
+
+    In stick-breaking logits (mu_1 = sigmoid(t_1), the rest share 1 - mu_1 alike) the bound is a
+    sum of PSD matrices times exponentials of linear forms under lambda_max: convex, with
+    |d bound / d t_j| <= bound. So nested golden-section searches (partial minimisation keeps
+    convexity) to width `tol` in t are within about `tol` relative of the minimum, kinks too."""
+    As = [M @ M.T for M in blocks]
+    gains = [float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (A + A.T))[-1], 0.0))) for A in As]
+    live = [i for i, (A, g) in enumerate(zip(As, gains)) if np.any(A) and g > 0]
+    mu = np.zeros(len(blocks))
+    if len(live) <= 1:
+        mu[live[0] if live else 0] = 1.0
+        return mu
+    zero = np.zeros_like(As[0])
+    _, nu = _nested_min([As[i] for i in live], [gains[i] for i in live], zero, 1.0, tol)
+    mu[live] = nu
+    return mu
+
+
+T_CAP = 64.0  # |logit| cap: every weight searched is at least sigmoid(-64), about 1.6e-28
+
+
+def _nested_min(
+    As: list[np.ndarray], gains: list[float], C: np.ndarray, scale: float, tol: float
+) -> tuple[float, np.ndarray]:
+    """(min, argmin) over nu on the simplex of lambda_max(C + scale * sum_i A_i / nu_i)."""
+    if len(As) == 1:
+        S = C + scale * As[0]
+        return float(np.linalg.eigvalsh(0.5 * (S + S.T))[-1]), np.ones(1)
+
+    def f(t: float) -> tuple[float, np.ndarray]:
+        inv_p, inv_q = 1.0 + math.exp(-t), 1.0 + math.exp(t)  # 1 / nu_1 and 1 / (1 - nu_1)
+        value, rest = _nested_min(As[1:], gains[1:], C + scale * inv_p * As[0], scale * inv_q, tol)
+        return value, np.concatenate([[1.0 / inv_p], rest / inv_q])
+
+    t0 = math.log(gains[0] / sum(gains[1:]))  # weights ~ sqrt of the blocks' sizes to start
+    return _golden_convex(f, min(max(t0, -T_CAP), T_CAP), tol)
+
+
+def _golden_convex(f: Callable, t0: float, tol: float) -> tuple[float, np.ndarray]:
+    """Best (value, payload) of a convex f(t) -> (value, payload) on [-T_CAP, T_CAP]: bracket by
+    doubling steps from t0, then golden section to width tol."""
+    best: list = [np.inf, None]
+
+    def g(t: float) -> float:
+        value, payload = f(t)
+        if value < best[0]:
+            best[:] = [value, payload]
+        return value
+
+    def descend(f0: float, d: float) -> tuple[float, float, bool]:
+        """Walk from t0 in direction d while g falls: (near, far) end of a bracket, moved."""
+        prev, cur, fcur, step, moved = t0, t0, f0, 1.0, False
+        while True:
+            nxt = min(max(cur + d * step, -T_CAP), T_CAP)
+            if nxt == cur:  # at the cap
+                return prev, cur, moved
+            fn = g(nxt)
+            if fn >= fcur:
+                return prev, nxt, moved
+            prev, cur, fcur, step, moved = cur, nxt, fn, 2.0 * step, True
+
+    f0 = g(t0)
+    near, far, moved = descend(f0, 1.0)
+    if moved:
+        lo, hi = near, far
+    else:  # the minimum lies left of `far`
+        near_l, far_l, moved_l = descend(f0, -1.0)
+        lo, hi = far_l, near_l if moved_l else far
+    ratio = (math.sqrt(5.0) - 1.0) / 2.0
+    x1, x2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+    f1, f2 = g(x1), g(x2)
+    while hi - lo > tol:
+        if f1 <= f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - ratio * (hi - lo)
+            f1 = g(x1)
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + ratio * (hi - lo)
+            f2 = g(x2)
+    return best[0], best[1]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -189,6 +279,7 @@ class Certificate:
     clearance_between: np.ndarray  # (N,), m, same at intermediate points of interval k
     thrust_margin: np.ndarray  # (N,), N, min over limits of the worst-case slack in interval k
     failures: tuple[str, ...]  # one line per failed check: step and margin
+    reason: str  # the failed checks on one line, the worst case of each kind ('' if certified)
 
     def to_dataframe(self) -> pd.DataFrame:
         N = len(self.step_check)
@@ -262,6 +353,7 @@ def certify(
             clearance_between=nan,
             thrust_margin=nan,
             failures=tuple(failures),
+            reason=failures[0] + _count(failures),
         )
     step = zoh_map(scenario)
     ratio = np.empty(N)
@@ -270,7 +362,7 @@ def certify(
         Acl = step.A + step.B @ gains[k]
         ratio[k] = step_ratio(Acl, Q[k], s[k], Q[k + 1], s[k + 1], channels)
         if not ratio[k] <= 1.0 + TOL:
-            failures.append(f"invariance at step {k}: ratio {ratio[k]:.6g} > 1")
+            failures.append(f"invariance at step {k}: ratio {ratio[k]:.10g} > 1 + {TOL:g}")
         thrust[k] = thrust_margins(scenario, u_nom[k], u_nom[k + 1], gains[k], s[k] * Q[k])
         if not thrust[k] >= 0.0:
             failures.append(f"thrust at interval {k}: margin {thrust[k]:.4g} N < 0")
@@ -310,4 +402,30 @@ def certify(
         clearance_between=clear_between,
         thrust_margin=thrust,
         failures=tuple(failures),
+        reason=_reason(ratio, thrust, clear_node, clear_between),
     )
+
+
+def _count(bad: list | np.ndarray) -> str:
+    return f" ({len(bad)} failed)" if len(bad) > 1 else ""
+
+
+def _reason(
+    ratio: np.ndarray, thrust: np.ndarray, clear_node: np.ndarray, clear_between: np.ndarray
+) -> str:
+    """The failed checks on one line, the worst case of each kind ('' when all pass)."""
+    parts = []
+    bad = np.flatnonzero(~(ratio <= 1.0 + TOL))
+    if len(bad):
+        k = bad[np.argmax(np.nan_to_num(ratio[bad], nan=np.inf))]
+        parts.append(f"step ratio {ratio[k]:.10g} > 1 + {TOL:g} at step {k}{_count(bad)}")
+    for name, values, unit, where in (
+        ("thrust margin", thrust, "N", "at interval"),
+        ("clearance", clear_node, "m", "at node"),
+        ("clearance", clear_between, "m", "inside interval"),
+    ):
+        bad = np.flatnonzero(~(values >= 0.0))
+        if len(bad):
+            k = bad[np.argmin(np.nan_to_num(values[bad], nan=-np.inf))]
+            parts.append(f"{name} {values[k]:.4g} {unit} < 0 {where} {k}{_count(bad)}")
+    return ", ".join(parts)

@@ -26,7 +26,7 @@ from jaxscp.funnel.certificate import Certificate, certify
 
 log = logging.getLogger("jaxscp")
 
-Vec3 = tuple[float, float, float]
+AXES = "xyz"  # wind axis letters, as the Monte Carlo section's wind_axes
 ACCEPTED = ("optimal", "optimal_inaccurate")
 
 
@@ -35,7 +35,7 @@ class FunnelConfig:
     """Funnel synthesis settings (the study's `[funnel]` table)."""
 
     w_max: float = 1.0  # wind bound: m/s (drift) or m/s^2 (force)
-    wind_axes: tuple[Vec3, ...] = ((0.0, 1.0, 0.0),)  # directions the wind spans (orthonormalised)
+    wind_axes: str = "y"  # axis letters the wind blows along, e.g. "y" or "xy"
     wind_class: typing.Literal["zoh", "varying"] = "zoh"  # constant per interval, or varying inside
     alpha: float = 0.95  # level contraction per interval, in (0, 1)
     lambda_grid: int = 10  # line-search values of lambda = alpha * j / (lambda_grid + 1)
@@ -62,10 +62,14 @@ class FunnelConfig:
     def __post_init__(self) -> None:
         if not self.w_max > 0:
             raise ConfigError(f"w_max: must be > 0, got {self.w_max}")
-        if not self.wind_axes or np.linalg.matrix_rank(np.array(self.wind_axes)) != len(
-            self.wind_axes
+        axes = self.wind_axes
+        if (
+            not isinstance(axes, str)
+            or not axes
+            or any(a not in AXES for a in axes)
+            or len(set(axes)) != len(axes)
         ):
-            raise ConfigError("wind_axes: must be one to three linearly independent vectors")
+            raise ConfigError(f"wind_axes: must be distinct letters of 'xyz', got {axes!r}")
         if not 0 < self.alpha < 1:
             raise ConfigError(f"alpha: must lie in (0, 1), got {self.alpha}")
         if self.lambda_grid < 1:
@@ -91,9 +95,8 @@ class FunnelConfig:
 
 
 def wind_basis(cfg: FunnelConfig) -> np.ndarray:
-    """Orthonormal wind axes W (3, m)."""
-    W, R = np.linalg.qr(np.array(cfg.wind_axes, dtype=float).T)
-    return W * np.sign(np.diag(R))[None, :]
+    """Wind axes W (3, m): the identity's columns of cfg.wind_axes, in x, y, z order."""
+    return np.eye(3)[:, sorted(AXES.index(a) for a in cfg.wind_axes)]
 
 
 def disturbance_channels(
@@ -455,14 +458,14 @@ def line_search(problem: FunnelProblem, w_max: float, lambdas: np.ndarray) -> Sy
         if rec.status in ACCEPTED:
             sols.append((rec.objective, float(lam), problem.solution()))
     if not sols:
-        statuses = sorted({r.status for r in records})
+        statuses = ", ".join(sorted({r.status for r in records}))
         return SynthesisOutcome(
             funnel=None,
             solves=tuple(records),
-            reason=f"SDP at w_max={w_max:g}: solver {problem.cfg.solver} returned {statuses} "
-            "for every lambda (invariance LMI with obstacle/thrust/initial-set constraints)",
+            reason=f"w_max={w_max:g}: solver {problem.cfg.solver} status {statuses} for every "
+            f"lambda ({len(records)} tried)",
         )
-    reasons = []
+    first = ""
     for _, lam, (Q, c, gains) in sorted(sols, key=lambda s: s[0]):
         cert = certify_solution(
             problem.scenario, problem.cfg, problem.x_nom, problem.u_nom, Q, c, gains, lam, w_max
@@ -482,11 +485,12 @@ def line_search(problem: FunnelProblem, w_max: float, lambdas: np.ndarray) -> Sy
                 tuple(records),
             )
             return SynthesisOutcome(funnel=funnel, solves=tuple(records), reason="")
-        reasons.append(f"lambda={lam:.4g}: {cert.failures[0]}")
+        first = first or f"best lambda {lam:.4g}: {cert.reason}"
     return SynthesisOutcome(
         funnel=None,
         solves=tuple(records),
-        reason=f"w_max={w_max:g}: solved but not certified ({'; '.join(reasons[:2])})",
+        reason=f"w_max={w_max:g}: not certified ({len(sols)} of {len(records)} lambdas solved, "
+        f"{first})",
     )
 
 
@@ -494,28 +498,35 @@ def synthesize(
     scenario: Scenario, x_nom: np.ndarray, u_nom: np.ndarray, cfg: FunnelConfig
 ) -> tuple[SynthesisOutcome, FunnelProblem]:
     """Line search at cfg.w_max; then, if allowed and it failed, bisect the wind bound for the
-    largest certifiable one (coarser line search inside the bisection)."""
+    largest certifiable one (coarser line search inside the bisection). A failed or reduced
+    outcome's reason names every bound tried, with its outcome."""
     problem = FunnelProblem(scenario, x_nom, u_nom, cfg)
     outcome = line_search(problem, cfg.w_max, cfg.lambdas())
     if outcome.funnel is not None or not cfg.bisect_wind:
         return outcome, problem
     lo, hi, best = 0.0, cfg.w_max, None
     solves = list(outcome.solves)
+    tried = [outcome.reason]
     coarse = cfg.lambdas()[:: max(1, cfg.lambda_grid // 4)]
     for _ in range(cfg.bisect_steps):
         mid = 0.5 * (lo + hi)
         trial = line_search(problem, mid, coarse)
         solves.extend(trial.solves)
+        tried.append(trial.reason or f"w_max={mid:g}: certified (lambda {trial.funnel.lam:.4g})")
         if trial.funnel is not None:
             lo, best = mid, trial
         else:
             hi = mid
+    history = "; ".join(tried)
     if best is None:
-        return dataclasses.replace(outcome, solves=tuple(solves)), problem
+        reason = f"no bound certified, tried {history}"
+        return SynthesisOutcome(funnel=None, solves=tuple(solves), reason=reason), problem
     final = line_search(problem, lo, cfg.lambdas())
     solves.extend(final.solves)
     if final.funnel is None:
         final = best
     funnel = dataclasses.replace(final.funnel, solves=tuple(solves))
-    reason = f"w_max={cfg.w_max:g} not certifiable; largest certified bound {lo:.4g}"
+    reason = (
+        f"w_max={cfg.w_max:g} not certifiable; largest certified bound {lo:.4g}, tried {history}"
+    )
     return SynthesisOutcome(funnel=funnel, solves=tuple(solves), reason=reason), problem
