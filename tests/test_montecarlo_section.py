@@ -25,6 +25,18 @@ def test_a_class_keeps_its_winds_when_another_class_is_added(paper, nominal, tmp
     pd.testing.assert_frame_equal(rows["alone"], rows["after"])
 
 
+def test_comparisons_pair_the_strategies_on_the_same_winds(paper, nominal, tmp_path):
+    ctx = section_context(paper, nominal, tmp_path, samples_csv=True)
+    section.run(ctx, mc_config(wind_classes=["telegraph"], samples=64))
+    samples = pd.read_csv(tmp_path / "samples.csv")
+    (row,) = pd.read_csv(tmp_path / "comparisons.csv").to_dict("records")
+    a, b = (samples[samples["strategy"] == s].set_index("sample") for s in ("open_loop", "lqr"))
+    assert (row["strategy_a"], row["strategy_b"], row["n"]) == ("open_loop", "lqr", 64)
+    assert row["a_only"] == int((a["collided"] & ~b["collided"]).sum())
+    assert row["b_only"] == int((~a["collided"] & b["collided"]).sum())
+    assert row["fuel_diff_mean"] == pytest.approx((a["fuel"] - b["fuel"]).mean(), rel=1e-5)
+
+
 @pytest.mark.parametrize(
     "channel, certified, wind_class, w_max, covers",
     [

@@ -36,7 +36,7 @@ import pandas as pd
 from jaxscp.config import W_MAX_LIMIT, ConfigError, Scenario, axis_indices, check_wind_axes
 from jaxscp.executor import check_address, open_executor
 from jaxscp.lqr import tracking_gains
-from jaxscp.montecarlo import adversarial, receding, rollout, stats, tracking
+from jaxscp.montecarlo import adversarial, compare, receding, rollout, stats, tracking
 from jaxscp.wind import PER_INTERVAL, WIND_CLASSES, WindSpec, sample_wind
 
 log = logging.getLogger("jaxscp")
@@ -526,6 +526,8 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
         for c in tracking.FLAG_COLUMNS:
             table[c] = pd.array([row.get(c) for row in rows], dtype="Int64")
     table.to_csv(ctx.out_dir / "summary.csv", index=False, float_format="%.6g")
+    comparisons = compare.compare(per_class)
+    comparisons.to_csv(ctx.out_dir / "comparisons.csv", index=False, float_format="%.6g")
     if ctx.options.samples_csv:
         pd.concat(sample_frames).to_csv(
             ctx.out_dir / "samples.csv", index=False, float_format="%.9g"
