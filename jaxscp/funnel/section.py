@@ -11,7 +11,7 @@ import numpy as np
 
 from jaxscp.config import ConfigError, Scenario
 from jaxscp.funnel.plots import funnel_figures
-from jaxscp.funnel.synthesis import FunnelConfig, propagate_nominal, synthesize, wind_basis
+from jaxscp.funnel.synthesis import FunnelConfig, propagate_nominal, synthesize
 from jaxscp.funnel.thesis_variant import thesis_funnel
 
 log = logging.getLogger("jaxscp")
@@ -64,7 +64,7 @@ def run(ctx: Any, cfg: FunnelConfig) -> dict[str, Any]:
     times = np.array([r.solve_s for r in outcome.solves if r.solve_s > 0])
     entry: dict[str, Any] = {
         "requested_w_max": cfg.w_max,
-        "wind_axes": wind_basis(cfg).T.tolist(),
+        "wind_axes": cfg.wind_axes,
         "channel": scenario.wind_channel,
         "wind_class": cfg.wind_class,
         "nominal_margin_m": cfg.nominal_margin,

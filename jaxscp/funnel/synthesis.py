@@ -1,4 +1,4 @@
-"""Discrete-time funnel synthesis (DESIGN section 5) as a cvxpy SDP with a line search on lambda.
+"""Discrete-time funnel synthesis as a cvxpy SDP with a line search on lambda.
 
 Deviation map eta+ = (A + B K_k) eta + d_k (ZOH map, ZOH feedback on top of the FOH nominal),
 funnel E_k = {eta : eta' Q_k^-1 eta <= 1/c_k}, Y_k = K_k Q_k. The SDP is built once; lambda and
@@ -304,7 +304,7 @@ class Funnel:
     The certified sets are {eta : c_k eta' Q_k^-1 eta <= 1} with c the *tightened* levels
     1/s_k (>= the solver's c_solver); u = u_nom + gains (x - x_nom) in interval k."""
 
-    label: str  # "discrete" (DESIGN section 5) or "thesis" (finite-difference, comparison)
+    label: str  # "discrete" (exact ZOH deviation map) or "thesis" (finite-difference, comparison)
     t: np.ndarray  # (K,), s
     x_nom: np.ndarray  # (K, 6)
     u_nom: np.ndarray  # (K, 3)
