@@ -52,14 +52,14 @@ class Flight:
     wall_s: float  # s, strategy and simulation time
 
     def metrics(self, scenario: Scenario) -> FlightMetrics:
-        return flight_metrics(
-            jnp.asarray(self.x),
-            jnp.asarray(self.u_start),
-            jnp.asarray(self.u_end),
-            jnp.asarray(self.path[:, :3]),
-            jnp.asarray(scenario.centers),
-            jnp.asarray(scenario.radii),
-            jnp.asarray(scenario.x_final),
+        return flight_metrics(  # host arrays in: one compiled program, no staging
+            np.asarray(self.x),
+            np.asarray(self.u_start),
+            np.asarray(self.u_end),
+            np.asarray(self.path[:, :3]),
+            scenario.centers,
+            scenario.radii,
+            np.asarray(scenario.x_final, dtype=float),
             scenario.dt,
         )
 

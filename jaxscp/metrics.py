@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -72,6 +73,7 @@ class FlightMetrics:
         )
 
 
+@functools.partial(jax.jit, static_argnames=("dt",))
 def flight_metrics(
     x: jax.Array,
     u_start: jax.Array,
@@ -83,7 +85,8 @@ def flight_metrics(
     dt: float,
 ) -> FlightMetrics:
     """Metrics of a flight: nodes x (K, 6), controls per interval u_start/u_end (N, 3), and the
-    positions along the continuous path (M, 3) including the nodes."""
+    positions along the continuous path (M, 3) including the nodes. One compiled program per
+    shape (vmapped inside the batch evaluators)."""
     centers, radii = jnp.asarray(centers), jnp.asarray(radii)
     p = x[..., :3]
     node_clear = jnp.min(clearance(p, centers, radii), axis=-1)
@@ -106,15 +109,15 @@ def plan_metrics(scenario, plan, points_per_interval: int = 20) -> FlightMetrics
     intra-interval states."""
     from jaxscp.dynamics import dense_states
 
-    x, u = jnp.asarray(plan.x), jnp.asarray(plan.u)
-    _, states = dense_states(scenario, plan.x, plan.u, points_per_interval)
-    return flight_metrics(
+    x, u = np.asarray(plan.x, dtype=float), np.asarray(plan.u, dtype=float)
+    _, states = dense_states(scenario, x, u, points_per_interval)
+    return flight_metrics(  # host arrays in: one compiled program, no staging
         x,
         u[:-1],
         u[1:],
-        jnp.asarray(states[:, :3]),
-        jnp.asarray(scenario.centers),
-        jnp.asarray(scenario.radii),
-        jnp.asarray(scenario.x_final),
+        states[:, :3],
+        scenario.centers,
+        scenario.radii,
+        np.asarray(scenario.x_final, dtype=float),
         scenario.dt,
     )
