@@ -1,11 +1,18 @@
-"""The `jaxscp run` command: bad input, failed solves, and the files of a successful run."""
+"""The `jaxscp` command line: bad input, failed solves, the files of a successful run,
+interrupts, OS errors, what it prints on stderr, `check`, `--help` and `--version`."""
 
 from __future__ import annotations
 
+import argparse
+import errno
 import json
+import logging
+import os
 import re
+import signal
 import subprocess
 import sys
+import time
 from importlib import metadata
 from pathlib import Path
 
@@ -17,7 +24,10 @@ from jaxscp.cli import main
 from jaxscp.scp import ConvexSubproblem
 from jaxscp.study import SECTIONS, load_study, study_from_mapping
 
-PAPER = Path(__file__).parent.parent / "studies" / "paper.toml"
+ROOT = Path(__file__).parent.parent
+PAPER = ROOT / "studies" / "paper.toml"
+CUSTOM = ROOT / "studies" / "custom_scenario.toml"
+STUDIES = sorted((ROOT / "studies").glob("*.toml"))
 NOMINAL_COLUMNS = ["t", "px", "py", "pz", "vx", "vy", "vz", "ux", "uy", "uz"]
 HISTORY_COLUMNS = ["iteration", "cost", "fuel", "step", "virtual_control", "status", "solve_s"]
 
@@ -153,6 +163,25 @@ def leftovers(results: Path) -> list[str]:
     return sorted(p.name for p in results.iterdir()) if results.exists() else []
 
 
+def without_failed(results: Path) -> list[str]:
+    """What the results root holds besides the partial output a failed run keeps
+    (`<name>.failed/`): result folders and temporary folders."""
+    return [n for n in leftovers(results) if not n.endswith(".failed")]
+
+
+def previous_results(folder: Path, name: str = "paper") -> dict[str, bytes]:
+    """A result folder of an earlier run of study `name` (its manifest names it); its files."""
+    (folder / "figures").mkdir(parents=True)
+    (folder / "manifest.json").write_text(json.dumps({"study": name}) + "\n")
+    (folder / "marker.txt").write_text("previous run")
+    (folder / "figures" / "nominal_xy.png").write_bytes(bytes(range(256)))
+    return snapshot(folder)
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
 def test_failed_solve_names_status_and_iteration(tmp_path, capsys, monkeypatch):
     original = ConvexSubproblem.solve
     calls = []
@@ -165,19 +194,18 @@ def test_failed_solve_names_status_and_iteration(tmp_path, capsys, monkeypatch):
     rc, err, results = run_cli(tmp_path, foundation_toml(), capsys)
     assert rc != 0
     assert_one_line_error(err, "infeasible", "iteration 2")
-    assert leftovers(results) == []  # no study folder, no temporary folder
+    assert without_failed(results) == []  # no study folder, no temporary folder
 
 
 def test_failed_solve_keeps_the_previous_results(tmp_path, capsys, monkeypatch):
     old = tmp_path / "results" / "paper"
-    old.mkdir(parents=True)
-    (old / "marker.txt").write_text("previous run")
+    before = previous_results(old)
     monkeypatch.setattr(ConvexSubproblem, "solve", lambda self: ("solver_error: boom", 0.0))
     rc, err, results = run_cli(tmp_path, foundation_toml(), capsys)
     assert rc != 0
     assert_one_line_error(err, "solver_error", "iteration 1")
-    assert leftovers(results) == ["paper"]
-    assert (old / "marker.txt").read_text() == "previous run"
+    assert without_failed(results) == ["paper"]
+    assert snapshot(old) == before
 
 
 def test_non_convergence_is_an_error(tmp_path, capsys):
@@ -186,7 +214,7 @@ def test_non_convergence_is_an_error(tmp_path, capsys):
     rc, err, results = run_cli(tmp_path, text, capsys)
     assert rc != 0
     assert_one_line_error(err, "2 iterations")
-    assert leftovers(results) == []
+    assert without_failed(results) == []
 
 
 RECEDING_TABLE = """
@@ -334,10 +362,9 @@ def test_run_replaces_a_previous_folder(paper_run, tmp_path):
     study, _ = paper_run
     results = tmp_path / "results"
     stale = results / "paper"
-    stale.mkdir(parents=True)
-    (stale / "stale.txt").write_text("old")
+    previous_results(stale)
     assert main(["run", str(study), "--results", str(results), "--no-progress"]) == 0
-    assert not (stale / "stale.txt").exists()
+    assert not (stale / "marker.txt").exists()
     check_foundation_outputs(study, results)
 
 
@@ -400,3 +427,473 @@ def test_report_rewrites_the_tables_and_fails_cleanly(tmp_path, capsys):
     assert main(["report", str(doc), "--results", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("jaxscp: error: MC_TABLE:") and "\n" not in err
+
+
+# ----------------------------------------------------------------------------------------------
+# Interrupts: one line, exit status 128 + signal, no temporary folder, the previous results as
+# they were, no worker process left.
+
+POOL_TABLE = """
+[montecarlo]
+strategies = ["receding_scp"]
+wind_classes = ["constant"]
+samples = 64
+receding_samples = 64
+workers = 2
+"""
+
+
+def cli_process(*args: str) -> subprocess.Popen:
+    """`python -m jaxscp.cli ARGS` in its own session (a signal to it reaches nothing else)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "jaxscp.cli", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+
+
+def wait_until(condition, proc: subprocess.Popen, what: str) -> None:
+    """Poll `condition` until it holds; fail if the process exits first (or hangs for 5 min)."""
+    deadline = time.monotonic() + 300
+    while not condition():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"jaxscp exited with {proc.returncode} before {what}:\n{out}{err}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"no {what} after 300 s")
+        time.sleep(0.02)
+
+
+def temporaries(results: Path) -> list[str]:
+    return [n for n in leftovers(results) if n.startswith(".")]
+
+
+@pytest.mark.parametrize(
+    ("signum", "phase"),
+    [
+        (signal.SIGINT, "start"),
+        (signal.SIGTERM, "start"),
+        (signal.SIGINT, "workers"),
+        (signal.SIGTERM, "workers"),
+    ],
+    ids=["sigint_start", "sigterm_start", "sigint_workers", "sigterm_workers"],
+)
+def test_an_interrupted_run_leaves_everything_as_it_was(tmp_path, signum, phase):
+    """SIGINT / SIGTERM as soon as the temporary folder exists (the nominal solve in this
+    process), or while the local pool's workers fly receding-horizon samples."""
+    psutil = pytest.importorskip("psutil")
+    study = tmp_path / "paper.toml"
+    study.write_text(foundation_toml() + POOL_TABLE)
+    results = tmp_path / "results"
+    before = previous_results(results / "paper")
+    proc = cli_process("run", str(study), "--results", str(results), "--quiet")
+    parent, workers = psutil.Process(proc.pid), []
+    try:
+        wait_until(lambda: temporaries(results), proc, "a temporary folder")
+        if phase == "workers":
+
+            def pool_started() -> bool:
+                workers[:] = [c for c in parent.children() if "spawn_main" in " ".join(c.cmdline())]
+                return len(workers) == 2
+
+            wait_until(pool_started, proc, "two pool workers")
+        proc.send_signal(signum)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    name = signal.Signals(signum).name
+    assert proc.returncode == 128 + signum, err
+    assert err == f"jaxscp: interrupted ({name})\n"
+    assert out == ""
+    assert leftovers(results) == ["paper"]  # no temporary, failed or moved-aside folder
+    assert snapshot(results / "paper") == before
+    running = [w for w in workers if w.is_running() and w.status() != psutil.STATUS_ZOMBIE]
+    assert running == []
+
+
+SECOND_SIGNAL = """
+import os, signal, sys, time
+from jaxscp import cli
+
+def command(args):
+    try:
+        print("ready", flush=True)
+        while True:
+            time.sleep(0.01)
+    finally:  # a cleanup that a second signal interrupts
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(60)
+
+cli._command = command
+sys.exit(cli.main(["schema"]))
+"""
+
+
+def test_a_second_signal_during_cleanup_exits_at_once():
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SECOND_SIGNAL],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        assert proc.stdout.readline() == "ready\n"
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130  # the first signal's status
+    assert err == "jaxscp: interrupted again (SIGTERM), exiting now\n"
+
+
+LAUNCH = """
+import os, signal, sys, time
+from multiprocessing.context import SpawnProcess
+from jaxscp import cli
+
+class Worker(SpawnProcess):
+    @staticmethod
+    def _Popen(process_obj):
+        popen = SpawnProcess._Popen(process_obj)
+        with open(sys.argv[1], "w") as f:
+            f.write(str(popen.pid))
+        os.kill(os.getpid(), signal.SIGTERM)  # the worker runs, and `start` has not returned
+        for _ in range(1000):
+            pass
+        return popen
+
+def command(args):
+    Worker(target=time.sleep, args=(600,)).start()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        time.sleep(0.01)
+    return 0
+
+if __name__ == "__main__":  # a file, so that the spawned worker can import `Worker`
+    cli._command = command
+    sys.exit(cli.main(["schema"]))
+"""
+
+
+def test_an_interrupt_while_a_worker_is_launched_stops_it(tmp_path):
+    psutil = pytest.importorskip("psutil")
+    script, pid_file, err_file = tmp_path / "launch.py", tmp_path / "pid", tmp_path / "stderr"
+    script.write_text(LAUNCH)
+    with err_file.open("w") as err:  # a file, not a pipe: a live worker would hold a pipe open
+        proc = subprocess.run([sys.executable, str(script), str(pid_file)], stderr=err, timeout=60)
+    try:
+        worker = psutil.Process(int(pid_file.read_text()))
+        alive = worker.is_running() and worker.status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:  # stopped and reaped
+        alive = False
+    if alive:
+        worker.kill()
+    assert not alive
+    assert proc.returncode == 143
+    assert err_file.read_text() == "jaxscp: interrupted (SIGTERM)\n"
+
+
+def test_an_interrupt_swallowed_by_a_finaliser_is_raised_again(monkeypatch, capsys):
+    """A signal handled inside `__del__` (or a gc callback) raises where Python only reports
+    the exception; the command raises it again in its own code."""
+    from jaxscp import cli
+
+    class Finaliser:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(100):  # the handler runs here, and its exception is swallowed
+                pass
+
+    def command(args):
+        Finaliser()  # dropped at once: its __del__ runs here
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            time.sleep(0.01)
+        return 0
+
+    monkeypatch.setattr(cli, "_command", command)
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    assert main(["schema"]) == 143
+    assert capsys.readouterr().err == "jaxscp: interrupted (SIGTERM)\n"
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
+
+
+# ----------------------------------------------------------------------------------------------
+# OS errors: one line naming the path and the cause, exit status 2.
+
+
+def test_results_root_that_is_a_file(tmp_path, capsys):
+    study = tmp_path / "paper.toml"
+    study.write_text(foundation_toml())
+    results = tmp_path / "results"
+    results.write_text("not a folder")
+    rc = main(["run", str(study), "--results", str(results), "--no-progress"])
+    assert rc == 2
+    assert_one_line_error(capsys.readouterr().err, str(results), "is a file, not a folder")
+    assert results.read_text() == "not a folder"
+
+
+def test_results_root_below_a_file(tmp_path, capsys):
+    study = tmp_path / "paper.toml"
+    study.write_text(foundation_toml())
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    rc = main(["run", str(study), "--results", str(blocker / "results"), "--no-progress"])
+    assert rc == 2
+    assert_one_line_error(capsys.readouterr().err, f"{blocker} is a file, not a folder")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into any folder")
+def test_unwritable_results_root(tmp_path, capsys):
+    study = tmp_path / "paper.toml"
+    study.write_text(foundation_toml())
+    results = tmp_path / "results"
+    results.mkdir()
+    results.chmod(0o500)
+    try:
+        rc = main(["run", str(study), "--results", str(results), "--no-progress"])
+    finally:
+        results.chmod(0o700)
+    assert rc == 2
+    assert_one_line_error(capsys.readouterr().err, str(results), "not writable")
+
+
+def test_os_error_while_writing_the_results(tmp_path, capsys, monkeypatch):
+    """An OSError the writer meets (the folder's permissions changed, the disk is full)."""
+    import jaxscp.study
+
+    def refuse(prefix, dir):
+        raise PermissionError(errno.EACCES, "Permission denied", f"{dir}/{prefix}x")
+
+    monkeypatch.setattr(jaxscp.study.tempfile, "mkdtemp", refuse)
+    rc, err, results = run_cli(tmp_path, foundation_toml(), capsys)
+    assert rc == 2
+    assert_one_line_error(err, f"{results}/.tmp-paper-x: Permission denied")
+
+
+def test_study_path_that_is_a_folder(tmp_path, capsys):
+    rc = main(["run", str(tmp_path), "--results", str(tmp_path / "results")])
+    assert rc == 2
+    assert_one_line_error(capsys.readouterr().err, str(tmp_path), "is a folder")
+    assert not (tmp_path / "results").exists()
+
+
+def test_study_file_that_is_not_text(tmp_path, capsys):
+    study = tmp_path / "paper.toml"
+    study.write_bytes(b"name = '\xff\xfe'\n")
+    rc = main(["run", str(study), "--results", str(tmp_path / "results")])
+    assert rc == 2
+    assert_one_line_error(capsys.readouterr().err, str(study), "not UTF-8")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may read any file")
+def test_unreadable_study_file(tmp_path, capsys):
+    study = tmp_path / "paper.toml"
+    study.write_text(foundation_toml())
+    study.chmod(0o200)
+    rc = main(["run", str(study), "--results", str(tmp_path / "results")])
+    assert rc == 2
+    assert_one_line_error(capsys.readouterr().err, str(study), "Permission denied")
+
+
+def test_os_error_text_names_the_paths():
+    from jaxscp.cli import os_error_text
+
+    err = OSError(errno.EXDEV, "Invalid cross-device link", "/a/tmp", None, "/b/paper")
+    assert os_error_text(err) == "/a/tmp -> /b/paper: Invalid cross-device link"
+    assert os_error_text(OSError("no path here")) == "no path here"
+
+
+# ----------------------------------------------------------------------------------------------
+# stderr carries jaxscp's own lines only.
+
+NOISY = """
+import sys, warnings
+import jaxscp.study
+from jaxscp.cli import main
+from jaxscp.scp import ConvexSubproblem
+
+load, solve = jaxscp.study.load_study, ConvexSubproblem.solve
+
+def noisy_load(path):
+    for _ in range(3):
+        warnings.warn("jaxscp-test: before the run")
+    return load(path)
+
+def noisy_solve(self):
+    warnings.warn("jaxscp-test: inside the run")
+    return solve(self)
+
+jaxscp.study.load_study = noisy_load
+ConvexSubproblem.solve = noisy_solve
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_stderr_carries_only_jaxscp_lines(tmp_path):
+    """studies/custom_scenario.toml through the command, with warnings raised before the run
+    (the command prints each once) and inside it (the study counts them)."""
+    results = tmp_path / "results"
+    proc = subprocess.run(
+        [sys.executable, "-c", NOISY, "run", str(CUSTOM), "--results", str(results)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == f"wrote {results / 'custom_scenario'}\n"
+    lines = proc.stderr.splitlines()
+    assert lines and all(line.startswith("jaxscp: ") for line in lines), proc.stderr
+    for noise in ("Traceback", "backend 'tpu'", "warnings.warn(", "UserWarning: "):
+        assert noise not in proc.stderr, noise
+    assert [x for x in lines if "before the run" in x] == [
+        "jaxscp: warning (UserWarning): jaxscp-test: before the run"
+    ]
+    assert len([x for x in lines if "inside the run" in x]) == 1, proc.stderr
+    assert any(x.startswith("jaxscp: nominal: converged") for x in lines)
+    manifest = json.loads((results / "custom_scenario" / "manifest.json").read_text())
+    assert manifest["nominal"]["metrics"]["collided"] is False
+    assert list(manifest["sections"]) == ["strategies"]
+
+
+def log_record(name: str, level: int, message: str) -> logging.LogRecord:
+    return logging.LogRecord(name, level, __file__, 1, message, None, None)
+
+
+def test_other_libraries_log_a_line_per_warning_and_no_chatter():
+    from jaxscp import cli
+
+    session = cli._Session()
+    keep, line = cli._LineFilter(session).filter, cli._LineFormatter().format
+    tpu = log_record("jax._src.xla_bridge", logging.INFO, "Unable to initialize backend 'tpu'")
+    assert not keep(tpu)
+    lost = log_record("distributed.nanny", logging.WARNING, "worker lost\n  a second line")
+    assert keep(lost)
+    assert line(lost) == "jaxscp: warning: distributed.nanny: worker lost"
+    assert not keep(log_record("distributed.nanny", logging.WARNING, "worker lost"))
+    own = log_record("jaxscp", logging.INFO, "nominal: converged")
+    assert keep(own) and line(own) == "jaxscp: nominal: converged"
+    session.signum = signal.SIGINT  # interrupted: nothing but the final line
+    assert not keep(own)
+
+
+def test_warnings_outside_a_run_are_one_line_each(caplog):
+    import warnings
+
+    from jaxscp import cli
+
+    session = cli._Session()
+    with caplog.at_level(logging.WARNING, logger="jaxscp"), cli._warning_lines(session):
+        for _ in range(3):
+            warnings.warn_explicit("solution may be inaccurate\nmore", UserWarning, "x.py", 1)
+        warnings.warn_explicit("another", RuntimeWarning, "x.py", 2)
+    assert caplog.messages == [
+        "warning (UserWarning): solution may be inaccurate",
+        "warning (RuntimeWarning): another",
+    ]
+
+
+# ----------------------------------------------------------------------------------------------
+# check, --help, --version.
+
+
+def test_check_accepts_every_shipped_study(capsys, monkeypatch, tmp_path):
+    import jaxscp.study
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("check started work")
+
+    monkeypatch.setattr(jaxscp.study, "ScpEngine", no_work)
+    monkeypatch.chdir(tmp_path)
+    assert main(["check", *map(str, STUDIES)]) == 0
+    out = capsys.readouterr()
+    expected = []
+    for path in STUDIES:
+        sections = ", ".join(load_study(path).sections) or "none"
+        expected.append(f"ok: {path.stem} ({path}; sections: {sections})")
+    assert out.out.splitlines() == expected
+    assert out.err == ""
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_check_rejects_a_malformed_study(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(FULL_SCENARIO + "dt = 0.4\n[scp]\ntrust_radus = 4.0\n")
+    assert main(["check", str(CUSTOM), str(bad)]) == 2
+    out = capsys.readouterr()
+    assert out.out == f"ok: custom_scenario ({CUSTOM}; sections: strategies)\n"
+    assert_one_line_error(out.err, "scp.trust_radus", "unknown key")
+
+
+def test_check_in_a_real_process(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = 'bad'\n[scenario\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxscp.cli", "check", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert_one_line_error(proc.stderr, str(bad), "malformed TOML")
+    assert proc.stdout == ""
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exit:
+        main(["--version"])
+    assert exit.value.code == 0
+    assert capsys.readouterr().out == f"jaxscp {metadata.version('jaxscp')}\n"
+
+
+def parsers(parser: argparse.ArgumentParser):
+    """The parser and every subcommand's parser."""
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield from parsers(sub)
+
+
+def test_every_command_and_argument_has_help():
+    from jaxscp.cli import _parser
+
+    seen = 0
+    for parser in parsers(_parser()):
+        assert parser.description, parser.prog
+        for action in parser._actions:
+            assert action.help and action.help != argparse.SUPPRESS, (parser.prog, action.dest)
+            seen += 1
+            if isinstance(action, argparse._SubParsersAction):
+                for choice in action._choices_actions:
+                    assert choice.help, (parser.prog, choice.dest)
+    assert seen > 20
+
+
+def test_run_help_says_what_the_arguments_mean(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    for text in ("study TOML file, e.g. studies/paper.toml", "results root folder", "--quiet"):
+        assert text in out, text
+
+
+def test_a_closed_stdout_is_no_error():
+    """`jaxscp schema --markdown | head -1`: the reader went away; no traceback, status 1."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "jaxscp.cli", "schema", "--markdown"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 1
+    assert err == b""
