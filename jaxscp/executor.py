@@ -4,9 +4,12 @@ in task order; what a task computes must not depend on where it ran."""
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import re
+import signal
+import threading
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Protocol
@@ -59,6 +62,21 @@ def _collect(results: Iterable[Any], on_result: Callable | None) -> list[Any]:
     return out
 
 
+@contextlib.contextmanager
+def _sigint_ignored():
+    """Ignore SIGINT while worker processes start (they inherit it), so a Ctrl-C sent to the
+    whole process group reaches only this process, which stops the workers; from the main
+    thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 class LocalExecutor:
     """A pool of `workers` processes started with `spawn` (JAX is not fork-safe); one worker
     runs the tasks in this process. Workers start at the first `map`."""
@@ -82,7 +100,8 @@ class LocalExecutor:
             self._pool = ProcessPoolExecutor(
                 max_workers=self.n_workers, mp_context=multiprocessing.get_context("spawn")
             )
-        futures = [self._pool.submit(fn, task) for task in tasks]
+        with _sigint_ignored():  # workers start on submit and inherit the ignored SIGINT
+            futures = [self._pool.submit(fn, task) for task in tasks]
         try:
             return _collect((future.result() for future in futures), on_result)
         finally:

@@ -11,8 +11,11 @@ import os
 import platform
 import re
 import shutil
+import signal
 import tempfile
+import threading
 import time
+import tomllib
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -21,7 +24,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 from jaxscp.config import (
     ConfigError,
@@ -168,9 +170,15 @@ def load_study(path: Path) -> Study:
     """Parse and validate a study file; raises ConfigError naming the field."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such study file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder, not a study file") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read the study file ({err.strerror or err})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: malformed TOML ({err})") from None
     return study_from_mapping(data, source=path)
@@ -278,13 +286,37 @@ def _replace(tmp: Path, final: Path, name: str, marker: str) -> None:
     """Move `tmp` to `final`; a previous `final` (checked to be ours) is moved aside first and
     removed only once the new folder is in place."""
     check_replaceable(final, name, marker)
-    old = None
-    if final.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".old-{name}-", dir=final.parent))
-        os.replace(final, old / name)
-    os.replace(tmp, final)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    with _signals_deferred():
+        old = None
+        if final.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".old-{name}-", dir=final.parent))
+            os.replace(final, old / name)
+        try:
+            os.replace(tmp, final)
+        except BaseException:
+            if old is not None:  # put the previous result back
+                os.replace(old / name, final)
+            raise
+        finally:
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _signals_deferred():
+    """Hold SIGINT and SIGTERM (delivered on exit) while folders are swapped, where the OS
+    and the thread allow it."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not (
+        threading.main_thread()
+    ):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def _keep_failed(tmp: Path, results_root: Path, name: str, err: Exception) -> Path | None:
