@@ -1,6 +1,7 @@
 """Executors: task order, where tasks run, errors, and a scheduler that cannot be reached."""
 
 import os
+import signal
 import socket
 import time
 
@@ -26,6 +27,24 @@ def fail_on_two(t: int) -> int:
     if t == 2:
         raise ValueError("task 2 fails")
     return t
+
+
+def sigint_ignored(_: int) -> bool:
+    """Whether this worker ignores SIGINT."""
+    return signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+
+
+def test_pool_workers_ignore_sigint_and_the_parent_keeps_its_handler():
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        with LocalExecutor(2) as ex:
+            assert ex.map(sigint_ignored, [0, 1, 2, 3]) == [True] * 4
+        assert signal.getsignal(signal.SIGINT) is handler
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def closed_port() -> int:
