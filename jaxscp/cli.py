@@ -341,6 +341,20 @@ def _interrupts(session: _Session) -> Iterator[None]:
 # Set-up and commands.
 
 
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def single_threaded_blas() -> None:
+    """One BLAS thread (unless the user chose), set before numpy loads its BLAS: a threaded
+    BLAS rounds differently with the thread count, so solver results would depend on the
+    machine's cores and differ between this process and its pool or dask workers (which run
+    single-threaded). The parallelism is across processes and XLA devices instead."""
+    if "numpy" in sys.modules:
+        return
+    for name in BLAS_THREADS:
+        os.environ.setdefault(name, "1")
+
+
 def _one_host_device_per_core() -> None:
     """Expose one XLA host device per CPU core (unless the user chose), so the Monte Carlo
     evaluator can shard its sample axis across the cores; accelerators are unaffected."""
@@ -489,6 +503,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 2 bad input or a failed study,
     130 / 143 interrupted by SIGINT / SIGTERM)."""
     args = _parser().parse_args(argv)
+    single_threaded_blas()
     session = _Session()
     quiet = getattr(args, "quiet", False)
     with _interrupts(session), _stderr_lines(session, quiet), _warning_lines(session):

@@ -1,8 +1,11 @@
 import os
 
-import jax
-import numpy as np
-import pytest
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")  # as the CLI: results independent of the core count
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 os.environ.setdefault("JAXSCP_CACHE_DIR", "off")  # the CLI under test writes no user cache

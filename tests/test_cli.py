@@ -897,3 +897,22 @@ def test_a_closed_stdout_is_no_error():
     err = proc.stderr.read()
     assert proc.wait(timeout=120) == 1
     assert err == b""
+
+
+@pytest.mark.parametrize("user, want", [(None, "1"), ("3", "3")])
+def test_the_cli_runs_blas_single_threaded_unless_told(user, want):
+    """A threaded BLAS rounds with the thread count: the CLI pins it (before numpy loads) so
+    results do not depend on the machine's cores; a user's own setting wins."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if user is not None:
+        env["OPENBLAS_NUM_THREADS"] = user
+    script = (
+        "import os, sys; from jaxscp.cli import single_threaded_blas; "
+        "assert 'numpy' not in sys.modules; single_threaded_blas(); "
+        "print(os.environ['OPENBLAS_NUM_THREADS'])"
+    )
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == want
