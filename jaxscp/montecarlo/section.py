@@ -23,6 +23,7 @@ import logging
 import os
 import time
 import zlib
+from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -270,18 +271,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
     funnel = _funnel(ctx, cfg)
     plant = rollout.make_plant(scenario, cfg.n_substeps, cfg.axes)
-    source = rollout.PolicySource(
-        scenario=scenario, lqr_gains=tracking_gains(scenario, ctx.study.lqr), funnel=funnel
-    )
-    nominal_ref = rollout.reference(scenario, ctx.nominal.x, ctx.nominal.u, dtype)
-    flights = {}
-    for name in cfg.linear_strategies:
-        policy = rollout.POLICIES[name](source, dtype)
-        if name == "funnel":
-            ref = rollout.reference(scenario, funnel.x_nom, funnel.u_nom, dtype, funnel)
-            flights[name] = (ref, policy, True)
-        else:
-            flights[name] = (nominal_ref, policy, False)
+    flights = linear_flights(ctx, cfg, funnel, cfg.linear_strategies)
     spec = cfg.wind_spec(scenario)
     timings: dict[str, float] = {}
     rollouts = 0
@@ -435,28 +425,16 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
 
     check_spec = spec
     if funnel is not None and funnel.w_max < cfg.w_max:
-        check_spec = dataclasses.replace(spec, w_max=funnel.w_max)
+        check_spec = funnel_check_spec(cfg, scenario, funnel)
         log.info("montecarlo: funnel check at the certified bound w_max = %.4g", funnel.w_max)
     if funnel is not None and "funnel" in flights:
         t0 = time.perf_counter()
         ref, policy, _ = flights["funnel"]
-        q0 = jnp.asarray(funnel.Q[0], dtype)
         for wind_class in cfg.wind_classes:
-            wind_key = class_key(cfg, wind_class)
-            eta_key = named_key(cfg.seed, "funnel_check", wind_class)
-
-            def batch(idx, wind_key=wind_key, eta_key=eta_key, wind_class=wind_class):
-                idx = jnp.asarray(idx)
-                wind = sample_wind(wind_key, idx, wind_class, check_spec, dtype)
-                eta = rollout.boundary_deviations(
-                    eta_key, idx, q0, float(funnel.c[0]), cfg.boundary_fraction
-                )
-                return wind, eta
-
             m = rollout.evaluate(
                 plant,
                 {"funnel_check": (ref, policy, True)},
-                batch,
+                funnel_check_batch(cfg, scenario, funnel, wind_class),
                 cfg.funnel_samples,
                 cfg.chunk_size,
                 ctx.options.progress,
@@ -577,6 +555,65 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
             for name, ws in worst.items()
         },
     }
+
+
+def linear_flights(
+    ctx, cfg: MonteCarloConfig, funnel: rollout.Funnel | None, names: tuple[str, ...]
+) -> dict[str, tuple[rollout.Reference, rollout.Policy, bool]]:
+    """The linear-feedback strategies `names` as (reference, policy, with_ratio)."""
+    scenario = ctx.study.scenario
+    dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
+    source = rollout.PolicySource(
+        scenario=scenario, lqr_gains=tracking_gains(scenario, ctx.study.lqr), funnel=funnel
+    )
+    flights = {}
+    for name in names:
+        policy = rollout.POLICIES[name](source, dtype)
+        if name == "funnel":
+            ref = rollout.reference(scenario, funnel.x_nom, funnel.u_nom, dtype, funnel)
+            flights[name] = (ref, policy, True)
+        else:
+            ref = rollout.reference(scenario, ctx.nominal.x, ctx.nominal.u, dtype)
+            flights[name] = (ref, policy, False)
+    return flights
+
+
+def sample_batch(cfg: MonteCarloConfig, scenario: Scenario, wind_class: str) -> Callable:
+    """`batch(indices)` -> (wind, eta0 = 0) of a wind class's samples."""
+    dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
+    spec, key = cfg.wind_spec(scenario), class_key(cfg, wind_class)
+
+    def batch(idx):
+        wind = sample_wind(key, jnp.asarray(idx), wind_class, spec, dtype)
+        return wind, jnp.zeros((len(idx), 6), dtype)
+
+    return batch
+
+
+def funnel_check_spec(cfg: MonteCarloConfig, scenario: Scenario, funnel: rollout.Funnel):
+    """The wind of the funnel check: the study's, at most at the certified bound."""
+    spec = cfg.wind_spec(scenario)
+    return dataclasses.replace(spec, w_max=min(spec.w_max, funnel.w_max))
+
+
+def funnel_check_batch(
+    cfg: MonteCarloConfig, scenario: Scenario, funnel: rollout.Funnel, wind_class: str
+) -> Callable:
+    """`batch(indices)` -> (wind, eta0 in E_0) of a wind class's funnel-check samples."""
+    dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
+    spec, key = funnel_check_spec(cfg, scenario, funnel), class_key(cfg, wind_class)
+    eta_key = named_key(cfg.seed, "funnel_check", wind_class)
+    q0 = jnp.asarray(funnel.Q[0], dtype)
+
+    def batch(idx):
+        idx = jnp.asarray(idx)
+        wind = sample_wind(key, idx, wind_class, spec, dtype)
+        eta = rollout.boundary_deviations(
+            eta_key, idx, q0, float(funnel.c[0]), cfg.boundary_fraction
+        )
+        return wind, eta
+
+    return batch
 
 
 def _executor(ctx, cfg: MonteCarloConfig) -> AbstractContextManager:
