@@ -129,6 +129,30 @@ def _parser() -> argparse.ArgumentParser:
         help="print the whole reference as Markdown (what docs/reference.md holds)",
     )
 
+    replay = sub.add_parser(
+        "replay",
+        help="fly one Monte Carlo sample again and write its path",
+        description="Fly one sample of a study's Monte Carlo again, as the run flew it (the "
+        "same winds, chunks and devices, so its metrics equal the run's bit for bit), and "
+        "write RESULTS/<name>/replays/<strategy>_<class>_<sample>/: replay.json (the "
+        "metrics), path.csv, wind.csv and path.png. The study must have run.",
+    )
+    replay.add_argument("study", type=Path, help="study TOML file, e.g. studies/montecarlo.toml")
+    replay.add_argument(
+        "--strategy", required=True, help="a strategy of the study's Monte Carlo, or funnel_check"
+    )
+    replay.add_argument("--wind-class", required=True, help="one of the study's wind classes")
+    replay.add_argument(
+        "--sample",
+        required=True,
+        help="the sample number (0-based, as in samples.csv), or 'adversarial' for a "
+        "linear strategy's worst case from the gradient search",
+    )
+    replay.add_argument("--results", type=Path, default=RESULTS, help=results_help)
+    replay.add_argument(
+        "-q", "--quiet", action="store_true", help="print only warnings and errors on stderr"
+    )
+
     bench = sub.add_parser(
         "bench",
         help="measure throughput into RESULTS/bench/bench.csv",
@@ -425,6 +449,13 @@ def _load(path: Path) -> Study:
         raise CliError(f"{path}: not UTF-8 text ({err.reason} at byte {err.start})") from None
 
 
+def _sample_number(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise CliError(f"--sample: a sample number or 'adversarial', got {text!r}") from None
+
+
 def _check(paths: list[Path]) -> int:
     """`ok: <name> (...)` per valid study; one error line per invalid one (status 2)."""
     from jaxscp.config import ConfigError
@@ -480,6 +511,13 @@ def _command(args: argparse.Namespace) -> int:
                 scheduler=args.scheduler,
             )
             folder = run_study(study, args.results, options)
+            print(f"wrote {folder}")
+        elif args.command == "replay":
+            from jaxscp.montecarlo.replay import ADVERSARIAL, write_replay
+
+            study = _load(args.study)
+            sample = args.sample if args.sample == ADVERSARIAL else _sample_number(args.sample)
+            folder = write_replay(study, args.results, args.strategy, args.wind_class, sample)
             print(f"wrote {folder}")
         elif args.command == "bench":
             from jaxscp.bench import run_bench

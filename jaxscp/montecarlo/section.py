@@ -508,7 +508,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     comparisons.to_csv(ctx.out_dir / "comparisons.csv", index=False, float_format="%.6g")
     if ctx.options.samples_csv:
         pd.concat(sample_frames).to_csv(
-            ctx.out_dir / "samples.csv", index=False, float_format="%.9g"
+            ctx.out_dir / "samples.csv", index=False, float_format="%.17g"
         )
     t0 = time.perf_counter()
     figures = ctx.out_dir / "figures"
