@@ -44,6 +44,8 @@ def mc_config(**kw):
         chunk_size=16,
         adversarial_starts=0,
         figure_samples=0,
+        falsify_population=16,  # the chunk's shape: no other compilation
+        falsify_iterations=2,
     )
     base.update(kw)
     return from_mapping(section.MonteCarloConfig, base, "montecarlo")
@@ -108,7 +110,12 @@ def test_metrics_equal_cvxpy_closed_loop_on_the_same_winds(paper, nominal, engin
         for name, margin in (("tracking_scp", 0.0), ("tracking_scp_margin", 1.0)):
             r = row(summary, name, wind_class)
             assert r["n"] == N_TRACK
-            assert np.isnan(r["adversarial_min_clearance"])  # skipped for tracking
+            # the cross-entropy search's worst, one value per strategy for every class
+            found = entry["tracking"]["adversarial"][name]
+            assert r["adversarial_min_clearance"] == pytest.approx(
+                found["search"]["min_clearance"], rel=1e-6
+            )
+            assert found["search"]["flights"] == found["random_same_flights"]["flights"] == 32
             got = samples[(samples["strategy"] == name) & (samples["wind_class"] == wind_class)]
             assert len(got) == N_TRACK
             for i in range(N_TRACK):

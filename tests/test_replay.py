@@ -42,6 +42,7 @@ def flown(paper, nominal, tmp_path_factory):
         funnel_file=str(out / "funnel.npz"),
         funnel_samples=200,
         tracking_samples=24,
+        falsify_iterations=0,
         adversarial_starts=2,
         adversarial_steps=2,
     )

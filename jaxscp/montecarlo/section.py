@@ -5,8 +5,10 @@ batched-solver strategies `tracking_scp` and `tracking_scp_margin` (`montecarlo.
 the first `tracking_samples` of the same batch. Their rows carry the solver columns
 `solver_flagged` (samples with a node whose solve was infeasible or unconverged) and
 `solver_flagged_nodes`; those columns are in the summary whenever a tracking strategy is, and
-empty for the strategies without a solver. No adversarial search for the tracking strategies
-(no gradient through the ADMM iterations): their adversarial columns stay NaN.
+empty for the strategies without a solver. There is no gradient through the ADMM iterations,
+so the tracking strategies' adversarial column comes from a cross-entropy search over wind
+profiles (`montecarlo.falsify`, `falsify_population` x `falsify_iterations` flights), reported
+in the manifest beside random sampling with the same number of flights.
 
 `receding_scp` (`montecarlo.receding`: the SCP re-solved with cvxpy at every node) flies the first
 `receding_samples` of the same batch through an executor: a local pool of `workers` processes, or
@@ -62,6 +64,8 @@ class MonteCarloConfig:
     boundary_fraction: float = 0.8  # share of funnel-check starts on the boundary of E_0
     adversarial_starts: int = 64  # gradient-ascent starts per strategy
     adversarial_steps: int = 40  # gradient steps per start
+    falsify_population: int = 128  # tracking strategies: winds per cross-entropy iteration
+    falsify_iterations: int = 15  # cross-entropy iterations (0: no search)
     figure_samples: int = 40  # flights drawn per strategy
     tracking_horizon: int = 2  # intervals per tracking subproblem (tracking_scp*)
     tracking_margin: float = 1.0  # m, added to every radius by tracking_scp_margin
@@ -82,7 +86,14 @@ class MonteCarloConfig:
         ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("adversarial_starts", "adversarial_steps", "figure_samples", "workers"):
+        for name in (
+            "adversarial_starts",
+            "adversarial_steps",
+            "figure_samples",
+            "workers",
+            "falsify_population",
+            "falsify_iterations",
+        ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not 0 <= self.w_max <= W_MAX_LIMIT:
@@ -416,8 +427,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
         samples_run = n_track * len(plans) * len(cfg.wind_classes)
         log.info(
             "montecarlo: tracking strategies (%s), %d closed-loop samples, %.3g samples/s "
-            "(compilation included); no adversarial search for them (no gradient through "
-            "the ADMM solver): adversarial columns NaN",
+            "(compilation included)",
             ", ".join(plans),
             samples_run,
             samples_run / max(timings["tracking_s"], 1e-9),
@@ -491,6 +501,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                     cfg.adversarial_steps,
                     "ratio",
                 )
+    falsified = _falsify(ctx, cfg, plans, spec) if plans else {}
     timings["adversarial_s"] = time.perf_counter() - t0
     for row in rows:
         name = "funnel" if row["strategy"] == "funnel_check" else row["strategy"]
@@ -498,6 +509,8 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
             row["adversarial_min_clearance"] = worst[name]["penetration"].min_clearance
             if "ratio" in worst[name]:
                 row["adversarial_ratio_max"] = worst[name]["ratio"].ratio_max
+        if name in falsified:
+            row["adversarial_min_clearance"] = falsified[name]["search"]["min_clearance"]
 
     table = stats.summary_table(rows)
     if solver_strategies:
@@ -537,7 +550,8 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                     }
                     for name in plans
                 },
-                "adversarial": "skipped: no gradient through the batched ADMM solver",
+                "adversarial": falsified
+                or "skipped: falsify_iterations = 0 (no gradient through the ADMM solver)",
             }
         }
     return {
@@ -614,6 +628,48 @@ def funnel_check_batch(
         return wind, eta
 
     return batch
+
+
+def _falsify(ctx, cfg: MonteCarloConfig, plans: dict, spec: WindSpec) -> dict[str, dict]:
+    """The tracking strategies' worst winds by a cross-entropy search (no gradient through the
+    batched solver), each against random sampling with the same number of flights."""
+    from jaxscp.montecarlo.falsify import clearance_score, cross_entropy_search, random_search
+
+    out = {}
+    if not (cfg.falsify_iterations and cfg.falsify_population):
+        return out
+    scenario = ctx.study.scenario
+    for name, plan in plans.items():
+        score = clearance_score(scenario, plan)
+        found = cross_entropy_search(
+            score,
+            spec,
+            named_key(cfg.seed, "falsify", name),
+            pieces=scenario.n_intervals,
+            population=cfg.falsify_population,
+            iterations=cfg.falsify_iterations,
+        )
+        random_worst, _ = random_search(
+            score,
+            spec,
+            named_key(cfg.seed, "falsify_random", name),
+            found.flights,
+            cfg.falsify_population,
+        )
+        log.info(
+            "montecarlo: %s: cross-entropy search, worst min clearance %.4f m in %d flights "
+            "(random piecewise_interval winds, the same number of flights: %.4f m)",
+            name,
+            found.score,
+            found.flights,
+            random_worst,
+        )
+        out[name] = {
+            "search": {"min_clearance": found.score, "flights": found.flights},
+            "random_same_flights": {"min_clearance": random_worst, "flights": found.flights},
+            "method": "cross-entropy over one wind point per interval (no gradient)",
+        }
+    return out
 
 
 def _executor(ctx, cfg: MonteCarloConfig) -> AbstractContextManager:
