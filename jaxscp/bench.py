@@ -3,6 +3,9 @@
 All three fly the paper scenario (planar box, y-wind |w| <= 1 m/s, drift) with LQR feedback,
 20 sub-steps per interval and path clearance at every sub-step, in float64, in the same run.
 Wind is sampled beforehand (its rate is a row of its own); JAX times exclude compilation.
+The evaluator with continuous-time clearance (`rollout.evaluate`, exactness "verdicts", the
+studies' default, and "all") is timed against itself with sampled clearance on the same winds
+and chunks, with how many flights per 1e4 it re-examined and its largest correction.
 Without --quick also the solver strategies: batched tracking-style SCP, and receding-horizon
 SCP through the executors (a local process pool, a dask LocalCluster), each against cvxpy one
 problem at a time in this process on the same winds.
@@ -100,6 +103,64 @@ def _jax_rate(
         clear.block_until_ready()
         best = max(best, n / (time.perf_counter() - t0))
     return best, clear
+
+
+def _evaluate_rates(
+    plant, ref, policy, wind: jax.Array, chunk: int, repeats: int, modes: tuple[str, ...]
+) -> tuple[dict[str, float], dict[str, np.ndarray], dict[str, int]]:
+    """Best samples/s of `rollout.evaluate` per exactness mode over `repeats` interleaved passes
+    through `wind` (compiled beforehand), the min path clearance of each, and how many flights
+    each re-examined exactly."""
+    n = wind.shape[0]
+    eta = jnp.zeros((chunk, 6))
+
+    def batch(idx):
+        return wind[idx[0] : idx[0] + len(idx)], eta[: len(idx)]
+
+    flights = {"lqr": (ref, policy, False)}
+    clear, counts = {}, {}
+    for mode in modes:  # compile, and the results
+        report: dict[str, int] = {}
+        m = rollout.evaluate(plant, flights, batch, n, chunk, exactness=mode, report=report)
+        clear[mode], counts[mode] = m["lqr"]["min_clearance_path"], report.get("lqr", 0)
+    best = dict.fromkeys(modes, 0.0)
+    for _ in range(repeats):
+        for mode in modes:
+            t0 = time.perf_counter()
+            rollout.evaluate(plant, flights, batch, n, chunk, exactness=mode)
+            best[mode] = max(best[mode], n / (time.perf_counter() - t0))
+    return best, clear, counts
+
+
+def _exactness_rows(plant, ref, policy, wind: jax.Array, chunk: int, tag: str) -> list[tuple]:
+    """Rows of the evaluator's throughput with continuous-time clearance against sampled."""
+    if len(wind) % chunk:
+        raise ValueError("the bench's winds fill whole chunks")
+    modes = ("sampled", "verdicts", "all")
+    rates, clear, counts = _evaluate_rates(plant, ref, policy, wind, chunk, 5, modes)
+    base = rates["sampled"]
+    name = f"lqr_evaluate_per_s_{tag}"
+    rows = [
+        (f"{name}_exact", rates["verdicts"], "samples/s", f"{name}_sampled", base),
+        (f"{name}_exact_all", rates["all"], "samples/s", f"{name}_sampled", base),
+    ]
+    out = [(*r, r[1] / r[4]) for r in rows]
+    per = 1e4 / len(wind)
+    correction = float(np.max(clear["sampled"] - clear["all"]))
+    out += [
+        (f"{name}_sampled", base, "samples/s", "", np.nan, np.nan),
+        (
+            f"exact_reexamined_per_1e4_{tag}",
+            counts["verdicts"] * per,
+            "flights",
+            "",
+            np.nan,
+            np.nan,
+        ),
+        (f"exact_all_host_per_1e4_{tag}", counts["all"] * per, "flights", "", np.nan, np.nan),
+        (f"exact_max_correction_{tag}", correction, "m", "", np.nan, np.nan),
+    ]
+    return out
 
 
 def receding_bench_rows(
@@ -228,6 +289,8 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     rate_large, _ = _jax_rate(plant, ref, policy, wind_large, chunk * len(jax.devices()), 2)
     rate_sub, clear_sub = _jax_rate(plant, ref, policy, wind_sub, small, 3)
     tag_small, tag_large = ("1e3", "4e3") if quick else ("1e4", "1e6")
+    exact_rows = _exactness_rows(plant, ref, policy, wind_large[:small], small, tag_small)
+    exact_rows += _exactness_rows(plant, ref, policy, wind_sub, small, f"{tag_small}_substep_wind")
 
     n_np = small
     w_np = np.asarray(wind_large[:n_np])
@@ -257,6 +320,7 @@ def run_bench(results_root: Path, quick: bool) -> Path:
         table.append((f"{base}_rollouts_per_s", base_value, "rollouts/s", "", np.nan, np.nan))
     for name, value in rows:
         table.append((name, value, "samples/s", "", np.nan, np.nan))
+    table.extend(exact_rows)
     if not quick:  # batched tracking-style SCP against cvxpy one problem at a time
         from jaxscp.batched.bench import tracking_bench_rows
 

@@ -8,6 +8,11 @@ components, which XLA turns into fused loops over the batch. The plant and the o
 plain numbers compiled in as constants, and the sub-step minimum of the distances to all
 spheres is one reduction per node, so the sub-step positions are computed once.
 
+Path clearance is sampled at every sub-step end (`fly`); between two ends the path can dip
+closer to an obstacle. `fly_bounded` adds a certified bound on that dip, `fly_exact` the
+minimum over the continuous path (`jaxscp.montecarlo.exact`), and `evaluate` uses them so that
+collision verdicts are exact for every flight.
+
 A policy gives the correction added to the nominal ramp from the deviation eta_k = x_k - x_nom_k
 observed at node k. Policies are pytrees with `node_inputs()` (arrays with a leading node axis,
 scanned) and `correction(inputs_k, eta) -> (du_start, du_end)` on scalar components; new
@@ -31,6 +36,7 @@ import numpy as np
 
 from jaxscp.config import ConfigError, Scenario
 from jaxscp.metrics import GL_NODES, GL_WEIGHTS
+from jaxscp.montecarlo import exact as exact_clearance
 from jaxscp.simulate import substep_maps
 from jaxscp.wind import check_axes
 
@@ -160,7 +166,8 @@ class SampleMetrics:
     fuel_integral: jax.Array  # N s, int ||u(t)|| dt
     node_violation: jax.Array  # m, sum over nodes and spheres of the penetration depth
     min_clearance_node: jax.Array  # m
-    min_clearance_path: jax.Array  # m, at every sub-step end and node
+    min_clearance_path: jax.Array  # m, at every sub-step end and node (`fly`), or along the
+    # continuous path (`fly_exact`; `evaluate`: see its exactness)
     collided: jax.Array  # bool, path clearance < 0
     terminal_error: jax.Array  # ||x_N - x_f||_2
     max_thrust: jax.Array  # N
@@ -182,6 +189,17 @@ def _saturate(u: Scalars, plant: Plant) -> tuple[Scalars, jax.Array]:
         c = tuple(ci * scale for ci in c)
     sat = (jnp.abs(c[0] - u[0]) > 1e-12) | (jnp.abs(c[1] - u[1]) > 1e-12)
     return c, sat | (jnp.abs(c[2] - u[2]) > 1e-12)
+
+
+def _ramp(
+    plant: Plant, policy: Policy, pol_in: Any, ua_nom, ub_nom, eta: Scalars
+) -> tuple[Scalars, Scalars, jax.Array]:
+    """The saturated force ramp (u_start, u_end) of an interval from the deviation at its
+    start, and whether the actuator limits clipped it."""
+    du_a, du_b = policy.correction(pol_in, eta)
+    us, sat_a = _saturate(tuple(ua_nom[i] + du_a[i] for i in range(3)), plant)
+    ue, sat_b = _saturate(tuple(ub_nom[i] + du_b[i] for i in range(3)), plant)
+    return us, ue, sat_a | sat_b
 
 
 def _dist2(p: Scalars, ref: Reference) -> list[jax.Array]:
@@ -278,9 +296,45 @@ def fly(
     record: bool = False,
 ) -> SampleMetrics | tuple[SampleMetrics, dict[str, jax.Array]]:
     """One flight: wind (N, P, 3) held over P equal parts of each interval (P divides S),
-    initial deviation eta0 (6,). With `record`, also the states at every sub-step end
-    (N, S, 6) and the saturated ramps u_start, u_end (N, 3)."""
+    initial deviation eta0 (6,). Path clearance at every sub-step end and node. With
+    `record`, also the states at every sub-step end (N, S, 6) and the saturated ramps
+    u_start, u_end (N, 3)."""
+    return _flight(plant, ref, policy, wind, eta0, with_ratio, record, "sampled")
+
+
+def fly_bounded(
+    plant: Plant,
+    ref: Reference,
+    policy: Policy,
+    wind: jax.Array,
+    eta0: jax.Array,
+    with_ratio: bool = False,
+) -> tuple[SampleMetrics, jax.Array]:
+    """`fly`, and a certified lower bound of the continuous path clearance (the sampled
+    minimum less the most the path can dip between two sampled ends, `exact.sampled_bound`)."""
+    return _flight(plant, ref, policy, wind, eta0, with_ratio, False, "bounded")
+
+
+def fly_exact(
+    plant: Plant,
+    ref: Reference,
+    policy: Policy,
+    wind: jax.Array,
+    eta0: jax.Array,
+    with_ratio: bool = False,
+) -> tuple[SampleMetrics, jax.Array]:
+    """`fly` with the path clearance refined in continuous time (`jaxscp.montecarlo.exact`):
+    min_clearance_path is attained on the path and, with `collided`, exact unless it exceeds
+    the certified lower bound returned alongside by more than `exact.exact_tol`."""
+    return _flight(plant, ref, policy, wind, eta0, with_ratio, False, "exact")
+
+
+def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
+    """`fly` (mode "sampled"), `fly_bounded` ("bounded") or `fly_exact` ("exact")."""
     J = len(ref.radii)
+    refine = mode == "exact" and J > 0  # nothing to refine without obstacles
+    bounded = mode == "bounded" and J > 0
+    form = exact_clearance.polynomial_form(plant) if refine or bounded else {}
     b = ()  # one sample: scalar carries
     dtype = wind.dtype
     co = _coefficients(plant, wind.shape[1])
@@ -289,9 +343,6 @@ def fly(
     d0 = _dist2(x0[:3], ref)
     carry0 = dict(
         x=x0,
-        path_d2=tuple(d0),
-        node_d2=tuple(d0),
-        node_violation=zero,
         fuel=zero,
         fuel_integral=zero,
         max_thrust=zero,
@@ -300,17 +351,27 @@ def fly(
         ratio_peak_node=jnp.zeros(b, jnp.int32),
         ratio_later=jnp.full(b, -jnp.inf, dtype) if with_ratio else zero,
     )
+    carry0["path_d2"] = tuple(d0)
+    if refine:  # node states and per-interval sampled clearance come out of the scan instead
+        carry0["accel_max"] = zero
+    else:
+        carry0.update(node_d2=tuple(d0), node_violation=zero)
+    if bounded:  # the path's speed bound
+        carry0["path_speed"] = zero
+        if form["wind2"]:
+            carry0["wind_max"] = zero
 
     def node_step(carry, xs):
         k, x_nom, ua_nom, ub_nom, pol_in, w, q_inv, c = xs
         x = carry["x"]
         eta = tuple(x[i] - x_nom[i] for i in range(6))
         out = dict(carry)
-        d2 = _dist2(x[:3], ref)
-        out["node_d2"] = tuple(jnp.minimum(a, b) for a, b in zip(carry["node_d2"], d2))
-        out["node_violation"] = carry["node_violation"] + sum(
-            jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
-        )
+        if not refine:
+            d2 = _dist2(x[:3], ref)
+            out["node_d2"] = tuple(jnp.minimum(a, b) for a, b in zip(carry["node_d2"], d2))
+            out["node_violation"] = carry["node_violation"] + sum(
+                jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
+            )
         if with_ratio:
             r = _ratio(q_inv, c, eta)
             worse = r > carry["ratio_max"]
@@ -318,10 +379,8 @@ def fly(
             out["ratio_peak_node"] = jnp.where(worse, k, carry["ratio_peak_node"])
             later = jnp.where(k > 0, r, -jnp.inf)
             out["ratio_later"] = jnp.maximum(carry["ratio_later"], later)
-        du_a, du_b = policy.correction(pol_in, eta)
-        us, sat_a = _saturate(tuple(ua_nom[i] + du_a[i] for i in range(3)), plant)
-        ue, sat_b = _saturate(tuple(ub_nom[i] + du_b[i] for i in range(3)), plant)
-        out["saturated"] = carry["saturated"] | sat_a | sat_b
+        us, ue, sat = _ramp(plant, policy, pol_in, ua_nom, ub_nom, eta)
+        out["saturated"] = carry["saturated"] | sat
         # ||us + s du||^2 = a + s (2 b + s c) along the ramp, du = ue - us
         du = tuple(ue[i] - us[i] for i in range(3))
         qa = us[0] ** 2 + us[1] ** 2 + us[2] ** 2
@@ -336,6 +395,9 @@ def fly(
         out["fuel"] = carry["fuel"] + norm_start
         out["fuel_integral"] = carry["fuel_integral"] + plant.dt * gl
         out["max_thrust"] = jnp.maximum(carry["max_thrust"], jnp.maximum(norm_start, norm_end))
+        if refine:  # |u / m + g| along the ramp is largest at an end
+            accel = [_accel_norm(plant, u) for u in (us, ue)]
+            out["accel_max"] = jnp.maximum(carry["accel_max"], jnp.maximum(*accel))
         # The sub-step positions read the node's state and ramp from memory: without the
         # barrier XLA fuses the feedback into the sub-step kernel, recomputing it per sub-step.
         x, us, du = jax.lax.optimization_barrier((x, us, du))
@@ -350,9 +412,23 @@ def fly(
             out["path_d2"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_d2"], mins))
         v_end = [closed_form(co["v_end"], i)[0] for i in range(3)]
         out["x"] = tuple(pi[-1] for pi in p) + tuple(v_end)
+        if bounded:  # in the interval |p'| <= (|v_k| + |v_k+1| + A_k dt) / 2 + |w| (drift)
+            wmax = exact_clearance.wind_norm(w, plant.wind_axes)
+            speeds = [jnp.sqrt(sum(v[3 + i] ** 2 for i in range(3))) for v in (x, out["x"])]
+            accel = jnp.maximum(*(_accel_norm(plant, u) for u in (us, ue)))
+            if form["wind2"]:
+                accel = accel + wmax
+                out["wind_max"] = jnp.maximum(carry["wind_max"], wmax)
+            speed = (speeds[0] + speeds[1] + accel * plant.dt) / 2.0
+            if form["wind1"]:
+                speed = speed + wmax
+            out["path_speed"] = jnp.maximum(carry["path_speed"], speed)
         if record:
             v = [closed_form(co["v"], i) for i in range(3)]
             ys = (jnp.stack(p + v, axis=-1), jnp.stack(us), jnp.stack(ue))
+        elif refine:
+            clear = [jnp.sqrt(m) - r for m, r in zip(mins, ref.radii)]
+            ys = (tuple(x), functools.reduce(jnp.minimum, clear))
         else:
             ys = None
         return out, ys
@@ -370,18 +446,51 @@ def fly(
     )
     carry, ys = jax.lax.scan(node_step, carry0, xs)
     x = carry["x"]
-    d2 = _dist2(x[:3], ref)
-    node_d2 = [jnp.minimum(a, b) for a, b in zip(carry["node_d2"], d2)]
-    node_violation = carry["node_violation"] + sum(
-        jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
-    )
+    if refine:  # the node metrics from the interval starts and the end
+        nodes, node_clear_sampled = ys
+        positions = tuple(jnp.concatenate([nodes[i], x[i][None]]) for i in range(3))
+        d2_nodes = _dist2(positions, ref)
+        node_d2 = [jnp.min(a) for a in d2_nodes]
+        node_violation = sum(
+            jnp.sum(jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2_nodes[j]))) for j in range(J)
+        )
+    else:
+        d2 = _dist2(x[:3], ref)
+        node_d2 = [jnp.minimum(a, b) for a, b in zip(carry["node_d2"], d2)]
+        node_violation = carry["node_violation"] + sum(
+            jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
+        )
     ratio_max, peak, later = carry["ratio_max"], carry["ratio_peak_node"], carry["ratio_later"]
     if with_ratio:
         r = _ratio(ref.q_inv[N], ref.c[N], tuple(x[i] - ref.x_nom[N, i] for i in range(6)))
         peak = jnp.where(r > ratio_max, N, peak)
         ratio_max = jnp.maximum(r, ratio_max)
         later = jnp.maximum(r, later)
-    if J:
+    lower = jnp.full(b, jnp.inf, dtype)
+    if refine:
+
+        def ramp_at(k, x_k):  # interval k's force ramp from its start state
+            pol_in = jax.tree.map(lambda a: a[k], policy.node_inputs())
+            eta = tuple(x_k[i] - ref.x_nom[k, i] for i in range(6))
+            us, ue, _ = _ramp(plant, policy, pol_in, ref.u_nom[k], ref.u_nom[k + 1], eta)
+            return us, ue
+
+        node_clear = jnp.min(
+            jnp.stack([jnp.sqrt(node_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
+        )
+        path_clear, lower = exact_clearance.refine_flight(
+            plant,
+            ref,
+            ramp_at,
+            wind,
+            nodes,
+            x,
+            node_clear_sampled,
+            tuple(d0),
+            carry["path_d2"],
+            carry["accel_max"],
+        )
+    elif J:
         node_clear = jnp.min(
             jnp.stack([jnp.sqrt(node_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
         )
@@ -392,6 +501,15 @@ def fly(
         path_clear = jnp.minimum(path_clear, node_clear)
     else:
         node_clear = path_clear = jnp.full(b, jnp.inf, dtype)
+    if bounded:
+        lower = exact_clearance.sampled_bound(
+            plant,
+            ref,
+            carry["path_d2"],
+            carry["max_thrust"],
+            carry["path_speed"],
+            carry.get("wind_max", zero),
+        )
     metrics = SampleMetrics(
         fuel=carry["fuel"],
         fuel_integral=carry["fuel_integral"],
@@ -406,10 +524,18 @@ def fly(
         ratio_peak_node=peak,
         ratio_max_after_start=later,
     )
+    if mode != "sampled":
+        return metrics, lower
     if not record:
         return metrics
     states, us, ue = ys
     return metrics, dict(states=states, u_start=us, u_end=ue)
+
+
+def _accel_norm(plant: Plant, u: Scalars) -> jax.Array:
+    """|u / m + g| (m/s^2) for a force u (N): the plant's velocity map per unit force and time."""
+    inv_mass = (plant.vm + plant.vp) / plant.pv
+    return jnp.sqrt(sum((inv_mass * u[i] + plant.zv[i] / plant.pv) ** 2 for i in range(3)))
 
 
 @functools.cache
@@ -425,16 +551,16 @@ def _compiler_options() -> dict[str, str]:
     return options
 
 
-def _fly_vmapped(plant, ref, policy, wind, eta0, with_ratio, record):
-    return jax.vmap(fly, in_axes=(None, None, None, 0, 0, None, None))(
-        plant, ref, policy, wind, eta0, with_ratio, record
+def _fly_vmapped(plant, ref, policy, wind, eta0, with_ratio, record, mode="sampled"):
+    return jax.vmap(_flight, in_axes=(None, None, None, 0, 0, None, None, None))(
+        plant, ref, policy, wind, eta0, with_ratio, record, mode
     )
 
 
 @functools.cache
 def _fly_batch_jit() -> Callable:
     options = _compiler_options()
-    return jax.jit(_fly_vmapped, static_argnums=(5, 6), compiler_options=options)
+    return jax.jit(_fly_vmapped, static_argnums=(5, 6, 7), compiler_options=options)
 
 
 def fly_batch(
@@ -447,7 +573,32 @@ def fly_batch(
     record: bool = False,
 ) -> SampleMetrics | tuple[SampleMetrics, dict[str, jax.Array]]:
     """`fly` vmapped over samples: wind (n, N, P, 3), eta0 (n, 6); jitted once per shape."""
-    return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio, record)
+    return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio, record, "sampled")
+
+
+def fly_batch_bounded(
+    plant: Plant,
+    ref: Reference,
+    policy: Policy,
+    wind: jax.Array,
+    eta0: jax.Array,
+    with_ratio: bool = False,
+) -> tuple[SampleMetrics, jax.Array]:
+    """`fly_bounded` vmapped over samples; jitted once per shape."""
+    return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio, False, "bounded")
+
+
+def fly_batch_exact(
+    plant: Plant,
+    ref: Reference,
+    policy: Policy,
+    wind: jax.Array,
+    eta0: jax.Array,
+    with_ratio: bool = False,
+) -> tuple[SampleMetrics, jax.Array]:
+    """`fly_exact` vmapped over samples: metrics and certified lower bounds of the path
+    clearance (n,); jitted once per shape."""
+    return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio, False, "exact")
 
 
 def reference(
@@ -597,6 +748,61 @@ def chunks(n: int, chunk_size: int, multiple: int = 1) -> Iterator[np.ndarray]:
         yield np.arange(start, start + size)
 
 
+EXACTNESS = ("verdicts", "all", "sampled")
+_COMPILED: set[Any] = set()  # kernels this process has run: their first chunk compiles no more
+
+
+def exact_path_clearance(
+    plant: Plant,
+    ref: Reference,
+    policy: Policy,
+    wind: Any,
+    eta0: Any,
+    with_ratio: bool = False,
+) -> np.ndarray:
+    """The exact minimum path clearance (n,) of flights (winds (n, N, P, 3), initial deviations
+    (n, 6)): `fly_batch_exact` (the batch padded to one of few sizes, so few shapes compile),
+    and the flights it does not certify re-examined on the host (`exact.reexamine`)."""
+    wind, eta0 = np.asarray(wind), np.asarray(eta0)
+    n = len(wind)
+    if n == 0:
+        return np.zeros(0)
+    pad = exact_clearance.padding(n)
+    w, e = jnp.asarray(wind[pad]), jnp.asarray(eta0[pad])
+    metrics, lower = fly_batch_exact(plant, ref, policy, w, e, with_ratio)
+    clear = np.array(metrics.min_clearance_path, dtype=float)[:n]
+    lower = np.asarray(lower, dtype=float)[:n]
+    open_ = np.nonzero(clear - lower > exact_clearance.exact_tol(wind.dtype))[0]
+    if len(open_):
+
+        def recorded(w, e):
+            return fly_batch(plant, ref, policy, w, e, with_ratio, record=True)
+
+        exact = exact_clearance.reexamine(plant, ref, wind[open_], eta0[open_], recorded)
+        clear[open_] = np.minimum(clear[open_], exact)
+    return clear
+
+
+@jax.jit
+def _take_jit(wind: jax.Array, eta0: jax.Array, rows: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return wind[rows], eta0[rows]
+
+
+def _take(wind: jax.Array, eta0: jax.Array, rows: np.ndarray) -> tuple[jax.Array, jax.Array]:
+    """Rows of a chunk's winds and initial deviations, the row count padded to few sizes."""
+    return _take_jit(wind, eta0, jnp.asarray(rows[exact_clearance.padding(len(rows))]))
+
+
+def _kernel_key(plant, flights, wind, eta0, exactness) -> tuple:
+    """What the compiled kernels of a chunk depend on (static data, shapes, dtypes)."""
+    shapes = tuple((a.shape, str(a.dtype)) for a in (wind, eta0))
+    statics = tuple(
+        (ref.centers, ref.radii, jax.tree.structure(policy), with_ratio)
+        for ref, policy, with_ratio in flights.values()
+    )
+    return plant, shapes, statics, exactness
+
+
 def evaluate(
     plant: Plant,
     flights: Mapping[str, tuple[Reference, Policy, bool]],
@@ -605,13 +811,29 @@ def evaluate(
     chunk_size: int,
     progress: bool = False,
     label: str = "",
+    exactness: str = "verdicts",
+    report: dict[str, int] | None = None,
 ) -> dict[str, dict[str, np.ndarray]]:
     """Fly every strategy (name -> (reference, policy, with_ratio)) through the same n samples,
     chunk by chunk (`chunk_size` samples per device). `batch(indices)` gives
-    (wind (c, N, P, 3), eta0 (c, 6)); returns per strategy the per-sample metrics (n,)."""
+    (wind (c, N, P, 3), eta0 (c, 6)); returns per strategy the per-sample metrics (n,).
+
+    `exactness` of the path clearance (`jaxscp.montecarlo.exact`):
+    "verdicts" (default): `collided` is exact for every flight, and so is min_clearance_path
+        for every flight whose sampled minimum lies within its certified dip bound of 0 or of
+        the smallest sampled minimum of the n flights (so the strategy's minimum over the
+        flights is exact too); the others keep the sampled minimum, an upper bound at most
+        their dip bound (a few mm) above the continuous one;
+    "all": min_clearance_path exact for every flight (a slower kernel);
+    "sampled": clearance at the sub-step ends only (`fly`).
+    `report`, when given, receives per strategy the number of flights re-examined exactly."""
     from tqdm import tqdm
 
+    if exactness not in EXACTNESS:
+        raise ValueError(f"exactness must be one of {EXACTNESS}, got {exactness!r}")
     parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in flights}
+    pending: dict[str, list[tuple]] = {name: [] for name in flights}  # flagged flights
+    running_min = {name: np.inf for name in flights}
     devices = jax.devices()
     sharding = None
     if len(devices) > 1:  # shard the sample axis across the visible devices
@@ -620,16 +842,82 @@ def evaluate(
     with tqdm(total=n, disable=not progress, desc=label, unit="sample", leave=False) as bar:
         for idx in chunks(n, chunk_size * len(devices), len(devices)):
             wind, eta0 = batch(idx)
+            key = _kernel_key(plant, flights, wind, eta0, exactness)
+            compiling = key not in _COMPILED
+            if compiling:  # XLA compiles the kernels on the first chunk, for up to minutes
+                bar.set_description_str(f"{label} (compiling)".strip())
             if sharding is not None:
                 wind, eta0 = jax.device_put((wind, eta0), sharding)
+            valid = np.asarray(idx) < n
             for name, (ref, policy, with_ratio) in flights.items():
-                metrics = fly_batch(plant, ref, policy, wind, eta0, with_ratio)
-                parts[name].append(metrics.to_numpy())
+                if exactness == "sampled":
+                    parts[name].append(
+                        fly_batch(plant, ref, policy, wind, eta0, with_ratio).to_numpy()
+                    )
+                    continue
+                fly_chunk = fly_batch_exact if exactness == "all" else fly_batch_bounded
+                metrics, lower = fly_chunk(plant, ref, policy, wind, eta0, with_ratio)
+                m, lower = metrics.to_numpy(), np.asarray(lower)
+                clear = m["min_clearance_path"]
+                if exactness == "all":  # those the kernel does not certify
+                    flagged = valid & (clear - lower > exact_clearance.exact_tol(clear.dtype))
+                else:  # a verdict that may change, or a candidate for the smallest minimum
+                    running_min[name] = min(running_min[name], float(np.min(clear[valid])))
+                    flagged = valid & (((lower < 0) & (clear >= 0)) | (lower < running_min[name]))
+                rows = np.nonzero(flagged)[0]
+                if len(rows):  # taken on the device: the chunk's winds stay there
+                    w, e = (np.asarray(a)[: len(rows)] for a in _take(wind, eta0, rows))
+                    pending[name].append((np.asarray(idx)[rows], w, e, lower[rows], clear[rows]))
+                parts[name].append(m)
+            if compiling:
+                _COMPILED.add(key)
+                bar.set_description_str(label)
             bar.update(min(len(idx), n - int(idx[0])))
-    return {
-        name: {k: np.concatenate([p[k] for p in ps])[:n] for k in ps[0]}
-        for name, ps in parts.items()
-    }
+        results = {
+            name: {k: np.concatenate([p[k] for p in ps])[:n] for k in ps[0]}
+            for name, ps in parts.items()
+        }
+        if exactness != "sampled":
+            bar.set_description_str(f"{label} (exact clearance)".strip())
+            counts = {
+                name: _refine(results[name], pending[name], exactness, plant, *flight)
+                for name, flight in flights.items()
+            }
+            if report is not None:
+                report.update(counts)
+            log.info(
+                "rollout %s: exact path clearance (%s): flights re-examined %s, of %d",
+                label,
+                exactness,
+                ", ".join(f"{name} {count}" for name, count in counts.items()),
+                n,
+            )
+    return results
+
+
+def _refine(m, pending, exactness, plant, ref, policy, with_ratio) -> int:
+    """Replace the flagged flights' path clearance and collision verdict by the exact ones;
+    returns how many flights were re-examined."""
+    if not pending:
+        return 0
+    index, wind, eta0, lower, sampled = (np.concatenate(a) for a in zip(*pending))
+    if exactness == "verdicts":  # drop candidates above the final smallest minimum
+        keep = ((lower < 0) & (sampled >= 0)) | (lower < np.min(m["min_clearance_path"]))
+        index, wind, eta0 = index[keep], wind[keep], eta0[keep]
+    if not len(index):
+        return 0
+    if exactness == "all":
+
+        def recorded(w, e):
+            return fly_batch(plant, ref, policy, w, e, with_ratio, record=True)
+
+        exact = exact_clearance.reexamine(plant, ref, wind, eta0, recorded)
+    else:
+        exact = exact_path_clearance(plant, ref, policy, wind, eta0, with_ratio)
+    clear = m["min_clearance_path"]
+    clear[index] = np.minimum(clear[index], exact.astype(clear.dtype))
+    m["collided"][index] = clear[index] < 0
+    return len(index)
 
 
 @partial(jax.jit, static_argnames=("boundary_fraction",))

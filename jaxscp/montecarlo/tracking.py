@@ -39,6 +39,7 @@ from jaxscp.trajectory import Trajectory
 TRACKING_STRATEGIES = {"tracking_scp": False, "tracking_scp_margin": True}
 DEFAULT_SETTINGS = AdmmSettings()
 FLAG_COLUMNS = ("solver_flagged", "solver_flagged_nodes")  # added to the summary
+_COMPILED: set[tuple] = set()  # closed loops this process has flown: they compile no more
 
 
 def expand_wind(wind: jax.Array, n_substeps: int) -> jax.Array:
@@ -162,10 +163,17 @@ def evaluate(
             wind = wind_of(idx)
             kept = max(0, min(keep_paths, n) - int(idx[0]))
             for name, plan in plans.items():
+                key = (name, plan.horizon, plan.margin, plan.maps.n_substeps, wind.shape)
+                compiling = key not in _COMPILED
+                if compiling:  # XLA compiles the closed loop on its first chunk
+                    bar.set_description_str(f"{label} (compiling)".strip())
                 flights = plan.fly(wind)
                 parts[name].append(sample_metrics(scenario, flights))
                 if kept:
                     paths[name].append(np.asarray(flights.path[:kept, :, :3]))
+                if compiling:
+                    _COMPILED.add(key)
+                    bar.set_description_str(label)
                 bar.update(min(len(idx), n - int(idx[0])))
     metrics = {
         name: {k: np.concatenate([p[k] for p in ps])[:n] for k in ps[0]}
