@@ -109,13 +109,17 @@ def _evaluate_rates(
     plant, ref, policy, wind: jax.Array, chunk: int, repeats: int, modes: tuple[str, ...]
 ) -> tuple[dict[str, float], dict[str, np.ndarray], dict[str, int]]:
     """Best samples/s of `rollout.evaluate` per exactness mode over `repeats` interleaved passes
-    through `wind` (compiled beforehand), the min path clearance of each, and how many flights
-    each re-examined exactly."""
+    through `wind` in chunks of `chunk` samples (all visible devices together; compiled
+    beforehand), the min path clearance of each, and how many flights each re-examined."""
     n = wind.shape[0]
+    if n % chunk or chunk % len(jax.devices()):
+        raise ValueError("the bench's winds fill whole chunks, shared evenly by the devices")
     eta = jnp.zeros((chunk, 6))
 
     def batch(idx):
         return wind[idx[0] : idx[0] + len(idx)], eta[: len(idx)]
+
+    chunk //= len(jax.devices())  # evaluate's chunk size is per device
 
     flights = {"lqr": (ref, policy, False)}
     clear, counts = {}, {}
@@ -132,34 +136,35 @@ def _evaluate_rates(
     return best, clear, counts
 
 
-def _exactness_rows(plant, ref, policy, wind: jax.Array, chunk: int, tag: str) -> list[tuple]:
-    """Rows of the evaluator's throughput with continuous-time clearance against sampled."""
-    if len(wind) % chunk:
-        raise ValueError("the bench's winds fill whole chunks")
-    modes = ("sampled", "verdicts", "all")
-    rates, clear, counts = _evaluate_rates(plant, ref, policy, wind, chunk, 5, modes)
+def _exactness_rows(
+    plant, ref, policy, wind: jax.Array, chunk: int, tag: str, every: bool = True
+) -> list[tuple]:
+    """Rows of the evaluator's throughput with continuous-time clearance against sampled, and
+    with `every` the rate, host share and largest correction of exactness "all"."""
+    modes = ("sampled", "verdicts", "all") if every else ("sampled", "verdicts")
+    repeats = 5 if every else 2
+    rates, clear, counts = _evaluate_rates(plant, ref, policy, wind, chunk, repeats, modes)
     base = rates["sampled"]
     name = f"lqr_evaluate_per_s_{tag}"
-    rows = [
-        (f"{name}_exact", rates["verdicts"], "samples/s", f"{name}_sampled", base),
-        (f"{name}_exact_all", rates["all"], "samples/s", f"{name}_sampled", base),
-    ]
+    rows = [(f"{name}_exact", rates["verdicts"], "samples/s", f"{name}_sampled", base)]
+    if every:
+        rows.append((f"{name}_exact_all", rates["all"], "samples/s", f"{name}_sampled", base))
     out = [(*r, r[1] / r[4]) for r in rows]
     per = 1e4 / len(wind)
-    correction = float(np.max(clear["sampled"] - clear["all"]))
+
+    def row(what, value, unit):
+        return (what, value, unit, "", np.nan, np.nan)
+
     out += [
-        (f"{name}_sampled", base, "samples/s", "", np.nan, np.nan),
-        (
-            f"exact_reexamined_per_1e4_{tag}",
-            counts["verdicts"] * per,
-            "flights",
-            "",
-            np.nan,
-            np.nan,
-        ),
-        (f"exact_all_host_per_1e4_{tag}", counts["all"] * per, "flights", "", np.nan, np.nan),
-        (f"exact_max_correction_{tag}", correction, "m", "", np.nan, np.nan),
+        row(f"{name}_sampled", base, "samples/s"),
+        row(f"exact_reexamined_per_1e4_{tag}", counts["verdicts"] * per, "flights"),
     ]
+    if every:
+        correction = float(np.max(clear["sampled"] - clear["all"]))
+        out += [
+            row(f"exact_all_host_per_1e4_{tag}", counts["all"] * per, "flights"),
+            row(f"exact_max_correction_{tag}", correction, "m"),
+        ]
     return out
 
 
@@ -290,6 +295,9 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     rate_sub, clear_sub = _jax_rate(plant, ref, policy, wind_sub, small, 3)
     tag_small, tag_large = ("1e3", "4e3") if quick else ("1e4", "1e6")
     exact_rows = _exactness_rows(plant, ref, policy, wind_large[:small], small, tag_small)
+    exact_rows += _exactness_rows(
+        plant, ref, policy, wind_large, chunk * len(jax.devices()), tag_large, every=False
+    )
     exact_rows += _exactness_rows(plant, ref, policy, wind_sub, small, f"{tag_small}_substep_wind")
 
     n_np = small

@@ -20,6 +20,9 @@ def test_bench_quick_writes_the_table(tmp_path):
 
     # the evaluator with continuous-time clearance against itself with sampled clearance
     values = dict(zip(frame["name"], frame["value"]))
+    large = measures[measures["baseline"] == "lqr_evaluate_per_s_4e3_sampled"]
+    assert list(large["name"]) == ["lqr_evaluate_per_s_4e3_exact"]
+    assert 0 <= values["exact_reexamined_per_1e4_4e3"] <= 1e4
     for tag in ("1e3", "1e3_substep_wind"):
         base = f"lqr_evaluate_per_s_{tag}_sampled"
         rows = measures[measures["baseline"] == base]

@@ -497,11 +497,17 @@ spec = WindSpec(w_max=1.0, n_intervals=N, n_substeps=4, dt=sc.dt)
 def batch(idx):
     w = sample_wind(jax.random.key(0), jnp.asarray(idx), "piecewise_substep", spec)
     return w, jnp.zeros((len(idx), 6))
-m = rollout.evaluate(plant, {"ol": (ref, pol, False)}, batch, 101, 25)["ol"]
+flights = {"ol": (ref, pol, False)}
+m = rollout.evaluate(plant, flights, batch, 101, 25, exactness="sampled")["ol"]
 wind, eta = batch(np.arange(101))
 single = rollout.fly_batch(plant, ref, pol, wind, eta).to_numpy()
 for k, v in single.items():
     np.testing.assert_allclose(m[k], v, rtol=1e-12, atol=1e-12, err_msg=k)
+exact = rollout.exact_path_clearance(plant, ref, pol, wind, eta)
+for exactness in ("verdicts", "all"):
+    e = rollout.evaluate(plant, flights, batch, 101, 25, exactness=exactness)["ol"]
+    np.testing.assert_array_equal(e["collided"], exact < 0)
+    assert abs(e["min_clearance_path"].min() - exact.min()) < 1e-9
 print("sharded ok")
 """
 

@@ -449,6 +449,22 @@ def padding(n: int, smallest: int = 64, factor: int = 2) -> np.ndarray:
     return np.concatenate([np.arange(n), np.zeros(size - n, int)])
 
 
+@jax.jit
+def _minimise_path(cubics: jax.Array, centers: jax.Array, radii: jax.Array):
+    """(minimum attained, certified lower bound) of the clearance (n,) over every sub-step of
+    flights given as sub-step cubics (n, N, S, 3, 4), each minimised by `minimise_substep`."""
+    values, lows = [], []
+    for j in range(centers.shape[0]):
+        q = tuple(
+            tuple(cubics[..., i, m] - (centers[j, i] if m == 0 else 0.0) for m in range(4))
+            for i in range(3)
+        )
+        value, low = minimise_substep(q)
+        values.append(jnp.min(jnp.sqrt(value), axis=(1, 2)) - radii[j])
+        lows.append(jnp.min(jnp.sqrt(jnp.maximum(low, 0.0)), axis=(1, 2)) - radii[j])
+    return jnp.min(jnp.stack(values), axis=0), jnp.min(jnp.stack(lows), axis=0)
+
+
 def reexamine(
     plant: Plant,
     ref: Reference,
@@ -458,12 +474,21 @@ def reexamine(
 ) -> np.ndarray:
     """The exact minimum path clearance (n,) of flights (winds (n, N, P, 3), initial deviations
     (n, 6)), re-flown by `fly_recorded(wind, eta0)` with their sub-step states recorded (the
-    batch padded to one of few sizes, so few shapes compile)."""
+    batch padded to one of few sizes, so few shapes compile): every sub-step minimised as in
+    the kernel's window, and the flights that leaves uncertified by the roots of D'
+    (`exact_clearance`)."""
     wind, eta0 = np.asarray(wind), np.asarray(eta0)
     n = len(wind)
     pad = padding(n, smallest=8)
     _, rec = fly_recorded(jnp.asarray(wind[pad]), jnp.asarray(eta0[pad]))
-    states, us, ue = (np.asarray(rec[k])[:n].astype(float) for k in ("states", "u_start", "u_end"))
-    start = np.asarray(ref.x_nom[0], float) + eta0.astype(float)
-    cubics = path_cubics(plant, start, states, us, ue, wind.astype(float))
-    return exact_clearance(plant, ref, cubics)
+    states, us, ue = (np.asarray(rec[k]).astype(float) for k in ("states", "u_start", "u_end"))
+    start = np.asarray(ref.x_nom[0], float) + eta0[pad].astype(float)
+    cubics = path_cubics(plant, start, states, us, ue, wind[pad].astype(float))
+    upper, lower = _minimise_path(
+        jnp.asarray(cubics), jnp.asarray(ref.centers, float), jnp.asarray(ref.radii, float)
+    )
+    upper, lower = np.asarray(upper)[:n], np.asarray(lower)[:n]
+    open_ = np.nonzero(upper - lower > exact_tol(np.float64))[0]
+    if len(open_):
+        upper[open_] = np.minimum(upper[open_], exact_clearance(plant, ref, cubics[open_]))
+    return upper
