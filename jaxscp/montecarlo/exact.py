@@ -21,10 +21,11 @@ Three layers, from cheap to exact:
   below by strong convexity), every other sub-step bounded below (those two intervals' from
   their end values, all others' from their sampled minima); the result is exact, to
   `exact_tol` (1e-9 m in float64), when that lower bound meets the minimum found.
-- `reexamine` (numpy, for the flights `refine_flight` leaves uncertified: nearly equal minima
-  further apart, a non-convex sub-step): the flight re-flown with its sub-step states
-  recorded, every sub-step whose lower bound lies below the best value minimised exactly (the
-  real roots of D' from its companion matrix, polished by Newton).
+- `reexamine`, for the flights `refine_flight` leaves uncertified (nearly equal minima further
+  apart, a non-convex sub-step): the flight re-flown with its sub-step states recorded and
+  every sub-step minimised as in the window; where that still leaves a gap (a non-convex
+  sub-step), every sub-step whose lower bound lies below the best value by the real roots of
+  D' from its companion matrix, polished by Newton (numpy, `exact_clearance`).
 
 `rollout.evaluate` combines them; see its `exactness` for what is exact for which flight.
 """
@@ -476,7 +477,7 @@ def reexamine(
     (n, 6)), re-flown by `fly_recorded(wind, eta0)` with their sub-step states recorded (the
     batch padded to one of few sizes, so few shapes compile): every sub-step minimised as in
     the kernel's window, and the flights that leaves uncertified by the roots of D'
-    (`exact_clearance`)."""
+    (`exact_clearance`). float64 whatever the flights' dtype."""
     wind, eta0 = np.asarray(wind), np.asarray(eta0)
     n = len(wind)
     pad = padding(n, smallest=8)
@@ -488,7 +489,9 @@ def reexamine(
         jnp.asarray(cubics), jnp.asarray(ref.centers, float), jnp.asarray(ref.radii, float)
     )
     upper, lower = np.asarray(upper)[:n], np.asarray(lower)[:n]
-    open_ = np.nonzero(upper - lower > exact_tol(np.float64))[0]
-    if len(open_):
-        upper[open_] = np.minimum(upper[open_], exact_clearance(plant, ref, cubics[open_]))
+    uncertified = np.nonzero(upper - lower > exact_tol(np.float64))[0]
+    if len(uncertified):
+        upper[uncertified] = np.minimum(
+            upper[uncertified], exact_clearance(plant, ref, cubics[uncertified])
+        )
     return upper

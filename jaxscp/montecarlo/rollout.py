@@ -772,14 +772,16 @@ def exact_path_clearance(
     metrics, lower = fly_batch_exact(plant, ref, policy, w, e, with_ratio)
     clear = np.array(metrics.min_clearance_path, dtype=float)[:n]
     lower = np.asarray(lower, dtype=float)[:n]
-    open_ = np.nonzero(clear - lower > exact_clearance.exact_tol(wind.dtype))[0]
-    if len(open_):
+    uncertified = np.nonzero(clear - lower > exact_clearance.exact_tol(wind.dtype))[0]
+    if len(uncertified):
 
         def recorded(w, e):
             return fly_batch(plant, ref, policy, w, e, with_ratio, record=True)
 
-        exact = exact_clearance.reexamine(plant, ref, wind[open_], eta0[open_], recorded)
-        clear[open_] = np.minimum(clear[open_], exact)
+        exact = exact_clearance.reexamine(
+            plant, ref, wind[uncertified], eta0[uncertified], recorded
+        )
+        clear[uncertified] = np.minimum(clear[uncertified], exact)
     return clear
 
 
@@ -896,8 +898,9 @@ def evaluate(
 
 
 def _refine(m, pending, exactness, plant, ref, policy, with_ratio) -> int:
-    """Replace the flagged flights' path clearance and collision verdict by the exact ones;
-    returns how many flights were re-examined."""
+    """Replace the flagged flights' path clearance and collision verdict by the exact ones,
+    each distinct flight (wind and initial deviation) flown once; returns how many distinct
+    flights were re-examined."""
     if not pending:
         return 0
     index, wind, eta0, lower, sampled = (np.concatenate(a) for a in zip(*pending))
@@ -906,6 +909,9 @@ def _refine(m, pending, exactness, plant, ref, policy, with_ratio) -> int:
         index, wind, eta0 = index[keep], wind[keep], eta0[keep]
     if not len(index):
         return 0
+    flights = np.concatenate([wind.reshape(len(wind), -1), eta0], axis=1)
+    _, first, same = np.unique(flights, axis=0, return_index=True, return_inverse=True)
+    wind, eta0 = wind[first], eta0[first]
     if exactness == "all":
 
         def recorded(w, e):
@@ -915,9 +921,9 @@ def _refine(m, pending, exactness, plant, ref, policy, with_ratio) -> int:
     else:
         exact = exact_path_clearance(plant, ref, policy, wind, eta0, with_ratio)
     clear = m["min_clearance_path"]
-    clear[index] = np.minimum(clear[index], exact.astype(clear.dtype))
+    clear[index] = np.minimum(clear[index], exact[same.reshape(-1)].astype(clear.dtype))
     m["collided"][index] = clear[index] < 0
-    return len(index)
+    return len(first)
 
 
 @partial(jax.jit, static_argnames=("boundary_fraction",))
