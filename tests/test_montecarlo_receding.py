@@ -262,3 +262,25 @@ def test_bench_rows(small, pool):
     assert ratio == pytest.approx(value / baseline_value, rel=1e-12)
     assert by_name["cvxpy_one_at_a_time_receding_samples_per_s"][1] == baseline_value
     assert by_name["max_abs_diff_receding_scp_min_clearance"][1] == 0.0  # the same flights
+
+
+def test_a_task_hands_its_warnings_back(small, monkeypatch):
+    """Warnings raised while a task flies (a solver's accuracy note, say) travel back in its
+    result and are raised in the process that runs the study, where they are counted; a
+    worker never prints them."""
+    import warnings
+
+    study, nominal = small
+    original = receding.fly_receding
+
+    def noisy(*args):
+        warnings.warn("Solution may be inaccurate.", UserWarning, stacklevel=1)
+        return original(*args)
+
+    monkeypatch.setattr(receding, "fly_receding", noisy)
+    w = winds(mc_config(), study.scenario, "constant", 2)
+    with LocalExecutor(1) as ex, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        receding.evaluate(ex, study.scenario, study.scp, nominal, {"constant": w}, S)
+    messages = [str(c.message) for c in caught]
+    assert messages.count("Solution may be inaccurate.") == 2  # once per flight

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import warnings
 from collections.abc import Callable, Mapping
 from functools import partial
 
@@ -73,6 +74,7 @@ class TaskResult:
     metrics: dict[str, np.ndarray]
     statuses: np.ndarray
     paths: np.ndarray
+    warnings: tuple[str, ...] = ()  # Python warnings the task raised (first lines), in order
 
 
 def engine_for(scenario: Scenario, scp: ScpConfig) -> ScpEngine:
@@ -149,10 +151,17 @@ def fly_task(task: RecedingTask) -> TaskResult:
     if task.n_substeps % P:
         raise ValueError(f"wind pieces per interval ({P}) must divide n_substeps")
     winds = np.repeat(winds, task.n_substeps // P, axis=2)  # as tracking.expand_wind
-    flights = [fly_receding(engine, task.nominal, w, maps) for w in winds]
+    with warnings.catch_warnings(record=True) as caught:  # handed back, not printed by a worker
+        warnings.simplefilter("always")
+        flights = [fly_receding(engine, task.nominal, w, maps) for w in winds]
     metrics, statuses = sample_metrics(task.scenario, flights)
     paths = np.stack([f.path[:, :3] for f in flights[: task.keep_paths]] or [np.zeros((0, 3))])
-    return TaskResult(metrics=metrics, statuses=statuses, paths=paths[: task.keep_paths])
+    return TaskResult(
+        metrics=metrics,
+        statuses=statuses,
+        paths=paths[: task.keep_paths],
+        warnings=tuple(str(w.message).strip().splitlines()[0] for w in caught),
+    )
 
 
 def evaluate(
@@ -192,6 +201,8 @@ def evaluate(
             on_sample(len(result.metrics["fuel"]))
 
     results = executor.map(fly_task, tasks, on_result=done)
+    for message in (m for r in results for m in r.warnings):  # raised here, where a run counts
+        warnings.warn(message, UserWarning, stacklevel=2)
     metrics: dict[str, dict[str, np.ndarray]] = {}
     for wind_class in winds:
         parts = [r.metrics for r, o in zip(results, owners) if o == wind_class]
