@@ -30,19 +30,17 @@ def batch_row(samples: pd.DataFrame, strategy: str, wind_class: str, i: int) -> 
 
 @pytest.fixture(scope="module")
 def flown(paper, nominal, tmp_path_factory):
-    """A section run of 300 samples in chunks of 128 (the last chunk padded), with a funnel
-    and a tracking strategy on the first 24 samples; its samples.csv."""
+    """A section run of 300 samples in chunks of 128 (the last chunk padded), with a funnel;
+    its samples.csv."""
     out = tmp_path_factory.mktemp("flown")
     K = tracking_gains(paper.scenario, paper.lqr)
     rollout.funnel_to_npz(lyapunov_funnel(paper.scenario, nominal, K, 0.5), out / "funnel.npz")
     cfg = mc_config(
-        strategies=["open_loop", "lqr", "funnel", "tracking_scp_margin"],
+        strategies=["open_loop", "lqr", "funnel"],
         wind_classes=["constant", "telegraph"],
         w_max=0.5,
         funnel_file=str(out / "funnel.npz"),
         funnel_samples=200,
-        tracking_samples=24,
-        falsify_iterations=0,
         adversarial_starts=2,
         adversarial_steps=2,
     )
@@ -58,7 +56,6 @@ def flown(paper, nominal, tmp_path_factory):
         ("open_loop", "constant", 5),
         ("funnel", "telegraph", 131),
         ("funnel_check", "telegraph", 77),
-        ("tracking_scp_margin", "telegraph", 23),
     ],
 )
 def test_a_replay_has_the_batch_metrics_bit_for_bit(flown, strategy, wind_class, i):
@@ -82,8 +79,6 @@ def test_the_adversarial_worst_replays_the_search(flown):
     assert r.metrics["min_clearance_path"] == pytest.approx(
         worst["adversarial_min_clearance"].iloc[0], abs=1e-6
     )
-    with pytest.raises(ConfigError, match="no adversarial search"):
-        replay(ctx, cfg, "tracking_scp_margin", "constant", "adversarial")
 
 
 @pytest.mark.parametrize(
@@ -92,13 +87,36 @@ def test_the_adversarial_worst_replays_the_search(flown):
         (("lqr", "bang_bang", 0), "wind_class: 'bang_bang' is not one of"),
         (("pid", "constant", 0), "strategy: 'pid' is not one of"),
         (("lqr", "constant", 300), "sample: lqr flew samples 0..299, got 300"),
-        (("tracking_scp_margin", "constant", 24), "flew samples 0..23"),
+        (("funnel_check", "constant", 200), "flew samples 0..199"),
     ],
 )
 def test_replay_refuses_what_the_run_never_flew(flown, args, words):
     ctx, cfg, _ = flown
     with pytest.raises(ConfigError, match=words.replace("(", r"\(").replace(".", r"\.")):
         replay(ctx, cfg, *args)
+
+
+@pytest.mark.slow
+def test_a_tracking_replay_has_the_batch_metrics(paper, nominal, tmp_path):
+    """The batched tracking closed loop (compiles the ADMM solver: slow)."""
+    cfg = mc_config(
+        strategies=["lqr", "tracking_scp_margin"],
+        wind_classes=["telegraph"],
+        samples=40,
+        tracking_samples=24,
+        falsify_iterations=0,
+    )
+    ctx = section_context(paper, nominal, tmp_path, samples_csv=True)
+    section.run(ctx, cfg)
+    samples = pd.read_csv(tmp_path / "samples.csv")
+    r = replay(ctx, cfg, "tracking_scp_margin", "telegraph", 23)
+    want = batch_row(samples, "tracking_scp_margin", "telegraph", 23)
+    for name in METRICS:
+        assert r.metrics[name] == want[name], name
+    with pytest.raises(ConfigError, match="no adversarial search"):
+        replay(ctx, cfg, "tracking_scp_margin", "telegraph", "adversarial")
+    with pytest.raises(ConfigError, match=r"flew samples 0\.\.23"):
+        replay(ctx, cfg, "tracking_scp_margin", "telegraph", 24)
 
 
 def test_jaxscp_replay_writes_the_sample(paper, tmp_path, capsys):
