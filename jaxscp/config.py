@@ -259,11 +259,14 @@ W_MAX_LIMIT = 1.0e3  # m/s or m/s^2: far beyond any wind a quadrotor study needs
 
 
 def check_wind_axes(axes: str, field: str = "wind_axes") -> None:
-    """ValueError naming `field` unless `axes` is a string of distinct letters of 'xyz'."""
-    if not isinstance(axes, str) or not axes or any(a not in AXES for a in axes):
-        raise ValueError(f"{field}: must be distinct letters of 'xyz', got {axes!r}")
-    if len(set(axes)) != len(axes):
-        raise ValueError(f"{field}: must be distinct letters of 'xyz', got {axes!r}")
+    """ConfigError naming `field` unless `axes` is a string of distinct letters of 'xyz'."""
+    if (
+        not isinstance(axes, str)
+        or not axes
+        or any(a not in AXES for a in axes)
+        or len(set(axes)) != len(axes)
+    ):
+        raise ConfigError(f"{field}: must be distinct letters of 'xyz', got {axes!r}")
 
 
 def axis_indices(axes: str) -> tuple[int, ...]:
@@ -284,10 +287,7 @@ class WindConfig:
             raise ConfigError(
                 f"w_max: must lie in [0, {W_MAX_LIMIT:g}] (m/s or m/s^2), got {self.w_max}"
             )
-        try:
-            check_wind_axes(self.axes, "axes")
-        except ValueError as err:
-            raise ConfigError(str(err)) from None
+        check_wind_axes(self.axes, "axes")
 
 
 def _paper_scenario() -> Scenario:

@@ -20,13 +20,12 @@ import numpy as np
 import pandas as pd
 import scipy.special
 
-from jaxscp.config import ConfigError, Scenario
+from jaxscp.config import ConfigError, Scenario, axis_indices, check_wind_axes
 from jaxscp.dynamics import foh_map, intra_interval_maps, zoh_map
 from jaxscp.funnel.certificate import Certificate, certify
 
 log = logging.getLogger("jaxscp")
 
-AXES = "xyz"  # wind axis letters, as the Monte Carlo section's wind_axes
 ACCEPTED = ("optimal", "optimal_inaccurate")
 
 
@@ -62,14 +61,7 @@ class FunnelConfig:
     def __post_init__(self) -> None:
         if not self.w_max > 0:
             raise ConfigError(f"w_max: must be > 0, got {self.w_max}")
-        axes = self.wind_axes
-        if (
-            not isinstance(axes, str)
-            or not axes
-            or any(a not in AXES for a in axes)
-            or len(set(axes)) != len(axes)
-        ):
-            raise ConfigError(f"wind_axes: must be distinct letters of 'xyz', got {axes!r}")
+        check_wind_axes(self.wind_axes)
         if not 0 < self.alpha < 1:
             raise ConfigError(f"alpha: must lie in (0, 1), got {self.alpha}")
         if self.lambda_grid < 1:
@@ -96,7 +88,7 @@ class FunnelConfig:
 
 def wind_basis(cfg: FunnelConfig) -> np.ndarray:
     """Wind axes W (3, m): the identity's columns of cfg.wind_axes, in x, y, z order."""
-    return np.eye(3)[:, sorted(AXES.index(a) for a in cfg.wind_axes)]
+    return np.eye(3)[:, list(axis_indices(cfg.wind_axes))]
 
 
 def disturbance_channels(

@@ -28,6 +28,7 @@ from jaxscp.montecarlo.section import (
     MonteCarloConfig,
     _funnel,
     funnel_check_batch,
+    funnel_check_spec,
     linear_flights,
     named_key,
     sample_batch,
@@ -202,7 +203,7 @@ def _adversarial(ctx, cfg, strategy, wind_class) -> Replay:
     spec = cfg.wind_spec(scenario)
     key = named_key(cfg.seed, "adversarial", name)
     if objective == "ratio":
-        spec = dataclasses.replace(spec, w_max=min(spec.w_max, funnel.w_max))
+        spec = funnel_check_spec(cfg, scenario, funnel)
         key = jax.random.fold_in(key, 1)
     worst = adversarial.search(
         plant, ref, policy, spec, key, cfg.adversarial_starts, cfg.adversarial_steps, objective

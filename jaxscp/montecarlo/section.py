@@ -133,10 +133,7 @@ class MonteCarloConfig:
                 )
         if len(set(self.wind_classes)) != len(self.wind_classes):
             raise ConfigError("wind_classes: names must be unique")
-        try:
-            check_wind_axes(self.wind_axes)
-        except ValueError as err:
-            raise ConfigError(str(err)) from None
+        check_wind_axes(self.wind_axes)
         for name in ("extreme_fraction", "boundary_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"{name}: must lie in [0, 1]")
@@ -159,6 +156,11 @@ class MonteCarloConfig:
     @property
     def axes(self) -> tuple[int, ...]:
         return axis_indices(self.wind_axes)
+
+    @property
+    def array_dtype(self) -> Any:
+        """The JAX dtype of `dtype`."""
+        return jnp.float64 if self.dtype == "float64" else jnp.float32
 
     def wind_spec(self, scenario: Scenario) -> WindSpec:
         return WindSpec(
@@ -279,7 +281,6 @@ def _funnel(ctx, cfg: MonteCarloConfig) -> rollout.Funnel | None:
 def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     """Write summary.csv (and samples.csv when asked) and figures; return manifest entries."""
     scenario = ctx.study.scenario
-    dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
     funnel = _funnel(ctx, cfg)
     plant = rollout.make_plant(scenario, cfg.n_substeps, cfg.axes)
     flights = linear_flights(ctx, cfg, funnel, cfg.linear_strategies)
@@ -308,15 +309,15 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     timings["sampled_s"] = timings["tracking_s"] = 0.0
 
     for wind_class in cfg.wind_classes:
-        wind_key = class_key(cfg, wind_class)
         captured: list[np.ndarray] = []  # the first n_capture winds of this class's batch
+        draw = sample_batch(cfg, scenario, wind_class)
 
-        def batch(idx, wind_key=wind_key, wind_class=wind_class, captured=captured):
-            wind = sample_wind(wind_key, jnp.asarray(idx), wind_class, spec, dtype)
+        def batch(idx, draw=draw, captured=captured):
+            wind, eta0 = draw(idx)
             take = int(np.sum(np.asarray(idx) < n_capture))
             if take:
                 captured.append(np.asarray(wind[:take], dtype=np.float64))
-            return wind, jnp.zeros((len(idx), 6), dtype)
+            return wind, eta0
 
         result: dict[str, dict[str, np.ndarray]] = {}
         t0 = time.perf_counter()
@@ -576,7 +577,7 @@ def linear_flights(
 ) -> dict[str, tuple[rollout.Reference, rollout.Policy, bool]]:
     """The linear-feedback strategies `names` as (reference, policy, with_ratio)."""
     scenario = ctx.study.scenario
-    dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
+    dtype = cfg.array_dtype
     source = rollout.PolicySource(
         scenario=scenario, lqr_gains=tracking_gains(scenario, ctx.study.lqr), funnel=funnel
     )
@@ -594,7 +595,7 @@ def linear_flights(
 
 def sample_batch(cfg: MonteCarloConfig, scenario: Scenario, wind_class: str) -> Callable:
     """`batch(indices)` -> (wind, eta0 = 0) of a wind class's samples."""
-    dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
+    dtype = cfg.array_dtype
     spec, key = cfg.wind_spec(scenario), class_key(cfg, wind_class)
 
     def batch(idx):
@@ -614,7 +615,7 @@ def funnel_check_batch(
     cfg: MonteCarloConfig, scenario: Scenario, funnel: rollout.Funnel, wind_class: str
 ) -> Callable:
     """`batch(indices)` -> (wind, eta0 in E_0) of a wind class's funnel-check samples."""
-    dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
+    dtype = cfg.array_dtype
     spec, key = funnel_check_spec(cfg, scenario, funnel), class_key(cfg, wind_class)
     eta_key = named_key(cfg.seed, "funnel_check", wind_class)
     q0 = jnp.asarray(funnel.Q[0], dtype)
@@ -720,7 +721,7 @@ def _figures(
     if n:
         idx = jnp.arange(n)
         wind_key = class_key(cfg, wind_class)
-        dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
+        dtype = cfg.array_dtype
         wind = sample_wind(wind_key, idx, wind_class, spec, dtype)
         for name, paths in (tracking_paths or {}).items():
             hits = per_class[wind_class][name]["collided"][: len(paths)]
