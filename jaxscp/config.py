@@ -226,6 +226,7 @@ class ScpConfig:
     w_virtual: float = 1.0e4  # weight of ||nu_dyn||_1
     w_terminal: float = 1.0e2  # weight of ||x_N - x_f||^2
     w_wall: float = 1.0e2  # weight of half-space wall slack epsilon
+    w_terminal_exact: float = 1.0e3  # weight of ||x_N - x_f||_1 under terminal = "exact"
     trust_radius: float = 4.0  # m, l1 bound on each node's position step
     max_iterations: int = 60
     tol_step: float = 1.0e-3  # max_k max(||x_k - x_ref_k||_inf, ||u_k - u_ref_k||_inf)
@@ -237,7 +238,8 @@ class ScpConfig:
     terminal: typing.Literal["hard", "soft"] = "hard"
 
     def __post_init__(self) -> None:
-        for name in ("w_trust", "w_fuel", "w_slack", "w_virtual", "w_terminal", "w_wall"):
+        weights = ("w_trust", "w_fuel", "w_slack", "w_virtual", "w_terminal", "w_wall")
+        for name in (*weights, "w_terminal_exact"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"{name}: must be >= 0")
         if not self.trust_radius > 0:

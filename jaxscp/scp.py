@@ -42,7 +42,7 @@ class Segment:
     walls: tuple[HalfSpace, ...] = ()
     u_init: np.ndarray | None = None  # (3,), N, fixed first control; None leaves it free
     u_final: np.ndarray | None = None  # (3,), N, fixed last control
-    terminal: str | None = None  # "hard" or "soft"; None takes ScpConfig.terminal
+    terminal: str | None = None  # "hard", "soft" or "exact"; None takes ScpConfig.terminal
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -179,6 +179,10 @@ class ConvexSubproblem:
         ]
         if terminal == "hard":
             cons.append(X[N] == self.x_final)
+        elif terminal == "exact":  # an exact penalty: the hard solution whenever one exists
+            cost += c.w_terminal_exact * cp.norm(X[N] - self.x_final, 1)
+        elif terminal != "soft":
+            raise ValueError(f"terminal: must be 'hard', 'soft' or 'exact', got {terminal!r}")
         if self.u_init is not None:
             cons.append(U[0] == self.u_init)
         if self.u_final is not None:

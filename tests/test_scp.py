@@ -15,10 +15,12 @@ from jaxscp.scp import (
     ScpEngine,
     ScpError,
     ScpIteration,
+    Segment,
     converged,
     straight_line,
 )
 from jaxscp.study import nominal_segment
+from jaxscp.trajectory import Trajectory
 
 I3, Z3 = np.eye(3), np.zeros((3, 3))
 
@@ -82,7 +84,12 @@ def assert_feasible_nominal(scen, traj, tol_dyn=1e-6, tol_box=1e-7):
 
 @pytest.mark.parametrize(
     ("n_intervals", "n_walls", "fix_u_init", "fix_u_final", "terminal"),
-    [(20, 0, True, True, "hard"), (20, 2, False, False, "soft"), (5, 1, True, False, "hard")],
+    [
+        (20, 0, True, True, "hard"),
+        (20, 2, False, False, "soft"),
+        (5, 1, True, False, "hard"),
+        (3, 1, True, True, "exact"),
+    ],
 )
 def test_subproblem_is_dpp(paper, n_intervals, n_walls, fix_u_init, fix_u_final, terminal):
     sub = ConvexSubproblem(
@@ -382,3 +389,63 @@ def test_convergence_test_by_hand(paper):
     assert converged([_it(1, 200.0, 0.5, 0.0), _it(2, 200.001, 0.5, 0.0)], cfg)  # 5e-6 change
     assert not converged([_it(1, 200.0, 0.5, 0.0), _it(2, 200.01, 0.5, 0.0)], cfg)  # 5e-5
     assert not converged([_it(1, 200.0, 0.5, 0.0), _it(2, 200.0, 0.5, 2e-6)], cfg)
+
+
+# ----------------------------------------------------------------------------------------------
+# The exact terminal penalty (receding-horizon re-solves).
+
+
+def test_exact_terminal_penalty_equals_the_hard_terminal_where_that_is_feasible(paper, nominal):
+    """Exact-penalty theory: with a weight above the goal's multipliers the l1 penalty's optimum
+    is the hard-terminal optimum. One subproblem about the nominal's last 4 intervals, from the
+    nominal's own state and force (feasible), both ways."""
+    k = paper.scenario.n_intervals - 4
+    engine = ScpEngine(paper.scenario, paper.scp)
+    tail = Trajectory(x=nominal.x[k:], u=nominal.u[k:], t=nominal.t[k:])
+    plans = {}
+    for terminal in ("hard", "exact"):
+        segment = Segment(
+            x_init=np.asarray(nominal.x[k]),
+            x_final=np.asarray(paper.scenario.x_final, dtype=float),
+            n_intervals=4,
+            t0=float(nominal.t[k]),
+            u_init=np.asarray(nominal.u[k]),
+            u_final=np.asarray(paper.scenario.u_final),
+            terminal=terminal,
+        )
+        result = engine.solve_once(segment, tail)
+        assert result.ok, result.message
+        plans[terminal] = result.trajectory
+    np.testing.assert_allclose(plans["exact"].x, plans["hard"].x, atol=1e-6)
+    np.testing.assert_allclose(plans["exact"].u, plans["hard"].u, atol=1e-6)
+    np.testing.assert_allclose(plans["exact"].x[-1], paper.scenario.x_final, atol=1e-7)
+
+
+def test_exact_terminal_penalty_keeps_the_dynamics_where_the_goal_is_unreachable(paper, nominal):
+    """One interval left, both forces fixed, the state 0.4 m off the plan in y: no force is free,
+    so the goal is out of reach. The hard goal needs virtual control; the exact penalty flies
+    the fixed ramp exactly (zero virtual control) and misses the goal by the 0.4 m offset."""
+    scen = paper.scenario
+    k = scen.n_intervals - 1
+    x = np.asarray(nominal.x[k], dtype=float) + np.array([0.0, 0.4, 0.0, 0.0, 0.0, 0.0])
+    engine = ScpEngine(scen, paper.scp)
+    out = {}
+    for terminal in ("hard", "exact"):
+        segment = Segment(
+            x_init=x,
+            x_final=np.asarray(scen.x_final, dtype=float),
+            n_intervals=1,
+            t0=float(nominal.t[k]),
+            u_init=np.asarray(nominal.u[k]),
+            u_final=np.asarray(scen.u_final),
+            terminal=terminal,
+        )
+        out[terminal] = engine.solve(segment)
+    assert out["hard"].status == "virtual_control"
+    exact = out["exact"]
+    assert exact.converged, exact.message
+    assert exact.history[-1].virtual_control <= paper.scp.tol_virtual
+    A, B_minus, B_plus, z = exact_foh(scen)  # the fixed ramp, propagated exactly
+    x1 = A @ x + B_minus @ nominal.u[k] + B_plus @ np.asarray(scen.u_final) + z
+    np.testing.assert_allclose(exact.trajectory.x[-1], x1, atol=1e-6)
+    assert abs(exact.trajectory.x[-1, 1] - scen.x_final[1]) == pytest.approx(0.4, abs=2e-3)

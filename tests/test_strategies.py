@@ -18,6 +18,7 @@ from jaxscp.scp import ScpEngine
 from jaxscp.simulate import substep_maps
 from jaxscp.strategies import section
 from jaxscp.strategies.feedback import OpenLoop
+from jaxscp.strategies.replanning import RecedingScp
 
 S = 10
 
@@ -104,6 +105,46 @@ def test_zero_wind_reproduces_the_nominal_flight(paper, nominal, ctx, cfg, gains
     fuel_tol = 1e-9 if name in ("open_loop", "lqr") else 0.05
     m, m_ref = flight.metrics(scenario), reference.metrics(scenario)
     assert abs(float(m.fuel) - float(m_ref.fuel)) < fuel_tol
+    if name.startswith("receding_scp"):  # a clean finish: every re-solve converged, goal met
+        assert flight.statuses == ("ok",) * scenario.n_intervals, flight.status
+        np.testing.assert_allclose(flight.x[-1], scenario.x_final, atol=1e-6)
+
+
+def test_receding_exact_terminal_flies_the_hard_terminal_flight_in_calm_air(paper, nominal, ctx):
+    """Where the hard goal is feasible (calm air) the exact penalty changes no re-solve: the
+    flights agree to what 20 chained SCP re-solves at Clarabel's 1e-8 tolerances on a flat
+    fuel cost leave (1e-5; a single subproblem agrees to 1e-6, tests/test_scp.py)."""
+    scenario = paper.scenario
+    maps = substep_maps(scenario, S)
+    calm = constant_wind(scenario, np.zeros(3), S)
+    flights = {
+        t: fly(RecedingScp(engine=ctx.engine, nominal=nominal, terminal=t), scenario, calm, maps)
+        for t in ("hard", "exact")
+    }
+    np.testing.assert_allclose(flights["exact"].x, flights["hard"].x, atol=1e-5)
+    np.testing.assert_allclose(flights["exact"].u_end, flights["hard"].u_end, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["receding_scp", "receding_scp_halfspace", "receding_scp_warc"])
+def test_receding_resolves_converge_under_wind(paper, nominal, ctx, cfg, gains, name):
+    """Under the paper's constant wind every re-solve converges with exact dynamics (the hard
+    goal's last two re-solves needed virtual control); the goal is missed by what the last
+    intervals' drift leaves, reported as the terminal error (WARC predicts the drift: none)."""
+    scenario = paper.scenario
+    maps = substep_maps(scenario, S)
+    wind = constant_wind(scenario, np.array(cfg.wind), S)
+    flight = fly(section.build(name, ctx, cfg, gains), scenario, wind, maps)
+    assert flight.statuses == ("ok",) * scenario.n_intervals, flight.status
+    error = float(flight.metrics(scenario).terminal_error)
+    if name == "receding_scp_warc":
+        assert error < 1e-6
+    else:  # at least the last interval's drift dt * |w|, which no force can undo in time
+        assert error >= scenario.dt * np.linalg.norm(cfg.wind) - 1e-9
+    if name == "receding_scp":
+        hard = fly(
+            RecedingScp(engine=ctx.engine, nominal=nominal, terminal="hard"), scenario, wind, maps
+        )
+        assert [s.split(" ")[0] for s in hard.statuses[-2:]] == ["virtual_control"] * 2
 
 
 def test_warc_removes_a_constant_wind_after_one_node(paper, nominal, ctx, cfg, gains):

@@ -35,12 +35,22 @@ class RecedingScp:
     for this node is added to the affine term of every remaining interval; the correction
     accumulates over nodes (a plan that already carries it predicts the wind's drift).
     A failed re-solve keeps flying the previous plan and is recorded in the command's status.
+
+    Terminal treatment ("exact", the default): the goal state enters every re-solve as the
+    exact l1 penalty w_terminal_exact ||x_N - x_f||_1 instead of a hard constraint. With the
+    node's force fixed for continuity and the final force fixed at hover, the last two
+    re-solves have fewer free forces than goal components once the vehicle is off its plan,
+    so a hard goal is infeasible there (the plan would need virtual control). The penalty
+    returns the hard-terminal plan whenever that is feasible (its weight exceeds the goal's
+    multipliers), and otherwise the plan that lands nearest the goal with exact dynamics;
+    the miss is the flight's terminal error. "hard" keeps the goal as a constraint.
     """
 
     engine: ScpEngine
     nominal: Trajectory
     walls: tuple[HalfSpace, ...] = ()
     warc: bool = False
+    terminal: str = "exact"
     name: str = "receding_scp"
 
     def initial_memory(self) -> Any:
@@ -66,6 +76,7 @@ class RecedingScp:
             walls=self.walls,
             u_init=np.asarray(previous.u[0], dtype=float),  # the force the ramp has reached
             u_final=None if scenario.u_final is None else np.asarray(scenario.u_final),
+            terminal=self.terminal,
         )
         guess_x = np.array(previous.x, dtype=float)
         guess_x[0] = x
