@@ -790,9 +790,14 @@ def _take_jit(wind: jax.Array, eta0: jax.Array, rows: jax.Array) -> tuple[jax.Ar
     return wind[rows], eta0[rows]
 
 
-def _take(wind: jax.Array, eta0: jax.Array, rows: np.ndarray) -> tuple[jax.Array, jax.Array]:
-    """Rows of a chunk's winds and initial deviations, the row count padded to few sizes."""
-    return _take_jit(wind, eta0, jnp.asarray(rows[exact_clearance.padding(len(rows))]))
+def _take(wind: jax.Array, eta0: jax.Array, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of a chunk's winds and initial deviations. On the host's CPU the arrays are read in
+    place (no copy, and no computation queued behind the next chunk's kernels); on another
+    device they are taken there (the row count padded to few sizes) and only the rows copied."""
+    if all(d.platform == "cpu" for d in wind.devices()):
+        return np.asarray(wind)[rows], np.asarray(eta0)[rows]
+    taken = _take_jit(wind, eta0, jnp.asarray(rows[exact_clearance.padding(len(rows))]))
+    return tuple(np.asarray(a)[: len(rows)] for a in taken)
 
 
 def _kernel_key(plant, flights, wind, eta0, exactness) -> tuple:
@@ -841,24 +846,38 @@ def evaluate(
     if len(devices) > 1:  # shard the sample axis across the visible devices
         mesh = jax.sharding.Mesh(np.array(devices), ("samples",))
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("samples"))
-    with tqdm(total=n, disable=not progress, desc=label, unit="sample", leave=False) as bar:
+
+    def dispatched() -> Iterator[tuple]:
+        """Each chunk with its kernels dispatched (they run while the host reads the last)."""
         for idx in chunks(n, chunk_size * len(devices), len(devices)):
             wind, eta0 = batch(idx)
             key = _kernel_key(plant, flights, wind, eta0, exactness)
-            compiling = key not in _COMPILED
-            if compiling:  # XLA compiles the kernels on the first chunk, for up to minutes
+            if key not in _COMPILED:  # XLA compiles the kernels on the first chunk
                 bar.set_description_str(f"{label} (compiling)".strip())
             if sharding is not None:
                 wind, eta0 = jax.device_put((wind, eta0), sharding)
-            valid = np.asarray(idx) < n
-            for name, (ref, policy, with_ratio) in flights.items():
-                if exactness == "sampled":
-                    parts[name].append(
-                        fly_batch(plant, ref, policy, wind, eta0, with_ratio).to_numpy()
-                    )
-                    continue
+            if exactness == "sampled":
+                fly_chunk = fly_batch
+            else:
                 fly_chunk = fly_batch_exact if exactness == "all" else fly_batch_bounded
-                metrics, lower = fly_chunk(plant, ref, policy, wind, eta0, with_ratio)
+            out = {
+                name: fly_chunk(plant, ref, policy, wind, eta0, with_ratio)
+                for name, (ref, policy, with_ratio) in flights.items()
+            }
+            yield idx, key, wind, eta0, out
+
+    with tqdm(total=n, disable=not progress, desc=label, unit="sample", leave=False) as bar:
+        stream = dispatched()
+        item = next(stream, None)
+        while item is not None:
+            idx, key, wind, eta0, out = item
+            item = next(stream, None)  # the next chunk's kernels run meanwhile
+            valid = np.asarray(idx) < n
+            for name, flown in out.items():
+                if exactness == "sampled":
+                    parts[name].append(flown.to_numpy())
+                    continue
+                metrics, lower = flown
                 m, lower = metrics.to_numpy(), np.asarray(lower)
                 clear = m["min_clearance_path"]
                 if exactness == "all":  # those the kernel does not certify
@@ -867,11 +886,11 @@ def evaluate(
                     running_min[name] = min(running_min[name], float(np.min(clear[valid])))
                     flagged = valid & (((lower < 0) & (clear >= 0)) | (lower < running_min[name]))
                 rows = np.nonzero(flagged)[0]
-                if len(rows):  # taken on the device: the chunk's winds stay there
-                    w, e = (np.asarray(a)[: len(rows)] for a in _take(wind, eta0, rows))
+                if len(rows):
+                    w, e = _take(wind, eta0, rows)
                     pending[name].append((np.asarray(idx)[rows], w, e, lower[rows], clear[rows]))
                 parts[name].append(m)
-            if compiling:
+            if key not in _COMPILED:
                 _COMPILED.add(key)
                 bar.set_description_str(label)
             bar.update(min(len(idx), n - int(idx[0])))
