@@ -36,7 +36,8 @@ from jaxscp.config import (
 )
 from jaxscp.executor import check_address
 from jaxscp.lqr import LqrConfig
-from jaxscp.scp import ScpEngine, ScpResult, Segment
+from jaxscp.planning import nominal_segment
+from jaxscp.scp import ScpEngine, ScpResult
 from jaxscp.trajectory import Trajectory
 
 log = logging.getLogger("jaxscp")
@@ -182,16 +183,6 @@ def load_study(path: Path) -> Study:
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: malformed TOML ({err})") from None
     return study_from_mapping(data, source=path)
-
-
-def nominal_segment(scenario: Scenario) -> Segment:
-    return Segment(
-        x_init=np.array(scenario.x_init),
-        x_final=np.array(scenario.x_final),
-        n_intervals=scenario.n_intervals,
-        u_init=None if scenario.u_init is None else np.array(scenario.u_init),
-        u_final=None if scenario.u_final is None else np.array(scenario.u_final),
-    )
 
 
 def package_versions() -> dict[str, str]:
