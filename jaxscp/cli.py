@@ -17,7 +17,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from types import FrameType
+from types import FrameType, ModuleType
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -161,6 +161,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--results", type=Path, default=RESULTS, help=results_help)
     bench.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
+    bench.add_argument(
+        "--latency",
+        action="store_true",
+        help="measure the start-up instead: whole `jaxscp run studies/nominal.toml` processes "
+        "(wall time, imports, XLA compilations) into RESULTS/bench/latency.csv",
+    )
 
     report = sub.add_parser(
         "report",
@@ -388,7 +394,7 @@ def _one_host_device_per_core() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}"
 
 
-def _compilation_cache(jax) -> None:
+def _compilation_cache(jax: ModuleType) -> None:
     """Keep compiled XLA programs between runs (a study's second run skips most compilation):
     in $JAXSCP_CACHE_DIR, else $XDG_CACHE_HOME/jaxscp/xla (~/.cache/jaxscp/xla);
     JAXSCP_CACHE_DIR=off disables it, and a JAX_COMPILATION_CACHE_DIR of the user's wins."""
@@ -402,15 +408,22 @@ def _compilation_cache(jax) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
-def _set_up_jax() -> None:
-    """float64, one host device per core, the compilation cache. JAX picks its platform as
-    usual (JAX_PLATFORMS, else an accelerator when its plugin is installed, else the CPU); its
-    probing of absent platforms logs at info level, which the command does not print."""
-    _one_host_device_per_core()
-    import jax
-
+def _configure_jax(jax: ModuleType) -> None:
     jax.config.update("jax_enable_x64", True)
     _compilation_cache(jax)
+
+
+def _set_up_jax() -> None:
+    """float64, one host device per core, the compilation cache, applied when JAX is first
+    imported: a command or study that computes nothing with JAX (a nominal-only study, say)
+    never loads it. JAX picks its platform as usual (JAX_PLATFORMS, else an accelerator when
+    its plugin is installed, else the CPU); its probing of absent platforms logs at info
+    level, which the command does not print."""
+    from jaxscp.deferred import import_cvxpy, on_jax_import
+
+    _one_host_device_per_core()
+    on_jax_import(_configure_jax)
+    import_cvxpy()
 
 
 def os_error_text(err: OSError) -> str:
@@ -487,6 +500,13 @@ def _command(args: argparse.Namespace) -> int:
         except ValueError as err:
             raise CliError(str(err)) from None
         print(f"updated {', '.join(done) or 'no tables'} in {args.document}")
+        return 0
+    if args.command == "bench" and args.latency:  # times other processes: no set-up here
+        from jaxscp.latency import run_latency_bench
+
+        check_results_root(args.results)
+        folder = run_latency_bench(args.results, repeats=1 if args.quick else 3)
+        print(f"wrote {folder / 'latency.csv'}")
         return 0
     _set_up_jax()
     from jaxscp import schema

@@ -4,17 +4,22 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import jax
 import numpy as np
 import pandas as pd
+
+from jaxscp.deferred import pytree
+
+if TYPE_CHECKING:
+    import jax
 
 STATE_COLUMNS = ("px", "py", "pz", "vx", "vy", "vz")
 CONTROL_COLUMNS = ("ux", "uy", "uz")
 COLUMNS = ("t", *STATE_COLUMNS, *CONTROL_COLUMNS)
 
 
-@jax.tree_util.register_dataclass
+@pytree  # registered with jax.tree_util once JAX is imported
 @dataclasses.dataclass(frozen=True)
 class Trajectory:
     """States and FOH controls at the nodes."""

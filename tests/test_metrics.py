@@ -166,3 +166,20 @@ def test_plan_metrics_of_the_nominal_by_independent_evaluation(paper, nominal):
     norms = np.linalg.norm((1 - s) * u[None, :-1] + s * u[None, 1:], axis=-1)  # (S, N)
     trap = dt * np.sum((norms[1:] + norms[:-1]) / 2, axis=0).sum() * (1 / 4000)
     assert float(m.fuel_integral) == pytest.approx(trap, rel=1e-7)
+
+
+def test_host_metrics_equal_the_jitted_ones(rng):
+    """plan_metrics evaluates the same formulas with numpy: equal to rounding on random
+    flights, with collisions and without, and with no obstacles at all."""
+    from jaxscp.metrics import _metrics
+
+    for k in range(20):
+        x = rng.normal(size=(6, 6)) * 3
+        u_start, u_end = rng.normal(size=(5, 3)) * 5, rng.normal(size=(5, 3)) * 5
+        path = rng.normal(size=(41, 3)) * 3
+        centers, radii = (CENTERS, RADII) if k % 5 else (np.zeros((0, 3)), np.zeros(0))
+        args = (x, u_start, u_end, path, centers, radii, rng.normal(size=6), 0.4)
+        host, jitted = _metrics(np, *args).to_dict(), flight_metrics(*args).to_dict()
+        assert host.keys() == jitted.keys()
+        for name, value in host.items():
+            assert value == pytest.approx(jitted[name], rel=1e-14, abs=1e-14), name
