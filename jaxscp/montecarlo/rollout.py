@@ -157,6 +157,44 @@ class LinearFeedback:
         return du, du
 
 
+_STATIC = (bool, int, str, type(None))  # controller fields compiled in, not traced
+
+
+@jax.tree_util.register_pytree_node_class
+class ControllerPolicy:
+    """A `jaxscp.control.Controller` in the kernel: its `step` at every node, its memory in the
+    scan's carry. The controller's float and array fields are the pytree's leaves, its other
+    fields static; it is rebuilt from them without running its __init__."""
+
+    def __init__(self, controller: Any):
+        self.controller = controller
+
+    def tree_flatten(self) -> tuple[list, tuple]:
+        c = self.controller
+        if not dataclasses.is_dataclass(c):
+            return [], (c, None, None)
+        names = tuple(f.name for f in dataclasses.fields(c))
+        values = [getattr(c, name) for name in names]
+        traced = tuple(not isinstance(v, _STATIC) for v in values)
+        static = tuple(v for v, t in zip(values, traced) if not t)
+        return [v for v, t in zip(values, traced) if t], (type(c), names, (traced, static))
+
+    @classmethod
+    def tree_unflatten(cls, aux: tuple, leaves: list) -> ControllerPolicy:
+        kind, names, split = aux
+        if names is None:
+            return cls(kind)
+        traced, static = split
+        leaves, static = iter(leaves), iter(static)
+        controller = object.__new__(kind)
+        for name, t in zip(names, traced):
+            object.__setattr__(controller, name, next(leaves) if t else next(static))
+        return cls(controller)
+
+    def node_inputs(self) -> jax.Array:
+        return None  # the controller reads its own data (ref, its fields); nothing is scanned
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class SampleMetrics:
@@ -332,6 +370,7 @@ def fly_exact(
 def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
     """`fly` (mode "sampled"), `fly_bounded` ("bounded") or `fly_exact` ("exact")."""
     J = len(ref.radii)
+    stepped = isinstance(policy, ControllerPolicy)  # a Controller, its memory carried
     refine = mode == "exact" and J > 0  # nothing to refine without obstacles
     bounded = mode == "bounded" and J > 0
     form = exact_clearance.polynomial_form(plant) if refine or bounded else {}
@@ -352,6 +391,8 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
         ratio_later=jnp.full(b, -jnp.inf, dtype) if with_ratio else zero,
     )
     carry0["path_d2"] = tuple(d0)
+    if stepped:
+        carry0["memory"] = policy.controller.init(jnp.stack(x0))
     if refine:  # node states and per-interval sampled clearance come out of the scan instead
         carry0["accel_max"] = zero
     else:
@@ -379,7 +420,12 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
             out["ratio_peak_node"] = jnp.where(worse, k, carry["ratio_peak_node"])
             later = jnp.where(k > 0, r, -jnp.inf)
             out["ratio_later"] = jnp.maximum(carry["ratio_later"], later)
-        us, ue, sat = _ramp(plant, policy, pol_in, ua_nom, ub_nom, eta)
+        if stepped:
+            (ua, ub), out["memory"] = policy.controller.step(k, jnp.stack(x), carry["memory"], ref)
+            (us, sat_a), (ue, sat_b) = (_saturate((u[0], u[1], u[2]), plant) for u in (ua, ub))
+            sat = sat_a | sat_b
+        else:
+            us, ue, sat = _ramp(plant, policy, pol_in, ua_nom, ub_nom, eta)
         out["saturated"] = carry["saturated"] | sat
         # ||us + s du||^2 = a + s (2 b + s c) along the ramp, du = ue - us
         du = tuple(ue[i] - us[i] for i in range(3))
@@ -428,7 +474,7 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
             ys = (jnp.stack(p + v, axis=-1), jnp.stack(us), jnp.stack(ue))
         elif refine:
             clear = [jnp.sqrt(m) - r for m, r in zip(mins, ref.radii)]
-            ys = (tuple(x), functools.reduce(jnp.minimum, clear))
+            ys = (tuple(x), functools.reduce(jnp.minimum, clear), (us, ue) if stepped else ())
         else:
             ys = None
         return out, ys
@@ -447,7 +493,7 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
     carry, ys = jax.lax.scan(node_step, carry0, xs)
     x = carry["x"]
     if refine:  # the node metrics from the interval starts and the end
-        nodes, node_clear_sampled = ys
+        nodes, node_clear_sampled, ramps = ys
         positions = tuple(jnp.concatenate([nodes[i], x[i][None]]) for i in range(3))
         d2_nodes = _dist2(positions, ref)
         node_d2 = [jnp.min(a) for a in d2_nodes]
@@ -470,6 +516,8 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
     if refine:
 
         def ramp_at(k, x_k):  # interval k's force ramp from its start state
+            if stepped:  # as flown: the controller's memory is not recomputed
+                return jax.tree.map(lambda a: a[k], ramps)
             pol_in = jax.tree.map(lambda a: a[k], policy.node_inputs())
             eta = tuple(x_k[i] - ref.x_nom[k, i] for i in range(6))
             us, ue, _ = _ramp(plant, policy, pol_in, ref.u_nom[k], ref.u_nom[k + 1], eta)

@@ -1,0 +1,144 @@
+"""The public API: imports without side effects, the README's example, and the generic
+controller path against the fast path and the host simulator."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxscp as js
+from jaxscp.closed_loop import Command, fly
+from jaxscp.montecarlo import rollout
+from jaxscp.montecarlo.section import named_key
+from jaxscp.simulate import substep_maps
+from jaxscp.wind import WindSpec, sample_wind
+
+README = Path(__file__).parent.parent / "README.md"
+
+
+def test_import_loads_no_dependency():
+    code = (
+        "import sys, jaxscp; "
+        "print(sorted(m for m in ('jax', 'numpy', 'cvxpy', 'pandas', 'scipy') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_every_export_comes_from_its_module():
+    for name in js.__all__:
+        module = importlib.import_module(js._EXPORTS[name])
+        assert getattr(js, name) is getattr(module, name), name
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        js.nope  # noqa: B018
+
+
+@pytest.fixture(scope="module")
+def example() -> dict:
+    """The namespace after running the README's Python API example."""
+    text = README.read_text()
+    section = text[text.index("## Python API") :]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    namespace: dict = {"__name__": "readme_example"}
+    exec(compile(code, "README.md (Python API)", "exec", dont_inherit=True), namespace)
+    return namespace
+
+
+def test_readme_example_summarises_both_controllers(example):
+    summary = example["summary"]
+    assert list(summary["strategy"]) == ["lqr", "pid"]
+    assert (summary["n"] == 10_000).all() and (summary["wind_class"] == "piecewise_interval").all()
+    frame = example["evaluation"].frame("pid", "piecewise_interval")
+    assert len(frame) == 10_000 and frame["collided"].sum() == summary["collisions"].iloc[1]
+    # the user's scenario, not the paper's: its two spheres are what the clearance is against
+    assert len(example["scenario"].obstacles) == 2
+
+
+@dataclasses.dataclass(frozen=True)
+class GenericAffine(js.Controller):
+    """The affine law written as a plain controller (not `js.Affine`: no fast path)."""
+
+    K: object
+
+    def step(self, k, x, memory, ref):
+        du = -self.K[k] @ (x - ref.x_nom[k])
+        return (ref.u_nom[k] + du, ref.u_nom[k + 1] + du), memory
+
+
+def test_generic_path_equals_fast_path(example):
+    scenario, nominal = example["scenario"], example["nominal"]
+    lqr = js.Affine.lqr(scenario)
+    out = js.evaluate(
+        {"fast": lqr, "generic": GenericAffine(K=lqr.K)},
+        scenario,
+        nominal,
+        wind=js.WindConfig(w_max=2.0, axes="xy"),
+        wind_classes="piecewise_substep",
+        n=256,
+        chunk_size=256,
+    )
+    for per_class in out.samples.values():
+        fast, generic = per_class["fast"], per_class["generic"]
+        np.testing.assert_array_equal(fast["collided"], generic["collided"])
+        for name in ("fuel", "fuel_integral", "min_clearance_path", "terminal_error"):
+            np.testing.assert_allclose(generic[name], fast[name], rtol=1e-12, atol=1e-12)
+
+
+def test_stateful_controller_matches_the_host_simulator(example):
+    """The PID's vmapped flights against `closed_loop.fly` (numpy, sub-step by sub-step)."""
+    scenario, nominal, pid = example["scenario"], example["nominal"], example["Pid"]()
+    S, n, cls = 20, 4, "piecewise_interval"
+    out = js.evaluate(
+        {"pid": pid},
+        scenario,
+        nominal,
+        wind=js.WindConfig(w_max=1.0, axes="y"),
+        wind_classes=cls,
+        n=n,
+        exactness="sampled",
+    )
+    ref = rollout.reference(scenario, nominal.x, nominal.u)
+    spec = WindSpec(w_max=1.0, axes=(1,), n_intervals=scenario.n_intervals, n_substeps=S, dt=0.4)
+    winds = sample_wind(named_key(0, "wind", cls), jnp.arange(n), cls, spec)
+
+    class Host:
+        def initial_memory(self):
+            return pid.init(jnp.asarray(scenario.x_init))
+
+        def command(self, k, x, memory):
+            (u0, u1), memory = pid.step(k, jnp.asarray(x), memory, ref)
+            return Command(u_start=np.asarray(u0), u_end=np.asarray(u1)), memory
+
+    maps = substep_maps(scenario, S)
+    for i in range(n):
+        wind = np.repeat(np.asarray(winds[i]), S, axis=1)  # (N, S, 3): held over each interval
+        host = fly(Host(), scenario, wind, maps).metrics(scenario)
+        for name in ("fuel", "fuel_integral", "min_clearance_path", "terminal_error"):
+            got = out.samples[cls]["pid"][name][i]
+            np.testing.assert_allclose(got, float(getattr(host, name)), rtol=1e-9, atol=1e-9)
+
+
+def test_bad_arguments_are_named():
+    scenario = js.preset("paper")
+    nominal = js.Trajectory(x=np.zeros((3, 6)), u=np.zeros((3, 3)), t=np.arange(3.0))
+    wind = js.WindConfig(w_max=1.0)
+    with pytest.raises(js.ConfigError, match="controllers"):
+        js.evaluate({}, scenario, nominal, wind=wind)
+    with pytest.raises(js.ConfigError, match=r"controllers\['x'\]"):
+        js.evaluate({"x": object()}, scenario, nominal, wind=wind)
+    with pytest.raises(js.ConfigError, match="wind_classes"):
+        js.evaluate(
+            {"x": js.Affine.open_loop(scenario)}, scenario, nominal, wind=wind, wind_classes="gusty"
+        )
+    with pytest.raises(js.ConfigError, match="nominal: needs 21 nodes"):
+        js.evaluate({"x": js.Affine.open_loop(scenario)}, scenario, nominal, wind=wind)
+    assert jax.config.read("jax_enable_x64")  # the tests run in float64 (conftest)
