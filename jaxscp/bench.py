@@ -6,6 +6,9 @@ Wind is sampled beforehand (its rate is a row of its own); JAX times exclude com
 The evaluator with continuous-time clearance (`rollout.evaluate`, exactness "verdicts", the
 studies' default, and "all") is timed against itself with sampled clearance on the same winds
 and chunks, with how many flights per 1e4 it re-examined and its largest correction.
+The streamed brute force (`montecarlo.stream`) runs in one child process per sample count, so
+each peak RSS (the child's own getrusage high-water mark) is comparable: memory flat in the
+sample count, and its rollouts/s against the in-memory evaluator's.
 Without --quick also the solver strategies: batched tracking-style SCP, and receding-horizon
 SCP through the executors (a local process pool, a dask LocalCluster), each against cvxpy one
 problem at a time in this process on the same winds.
@@ -13,7 +16,13 @@ problem at a time in this process on the same winds.
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import resource
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -166,6 +175,102 @@ def _exactness_rows(
             row(f"exact_max_correction_{tag}", correction, "m"),
         ]
     return out
+
+
+def stream_child(n: int, chunk: int, nominal_npz: str) -> dict[str, float]:
+    """In a fresh process: stream n LQR flights of the paper scenario through piecewise_interval
+    y-wind (|w| <= 1 m/s) in chunks of `chunk` (one chunk first, to compile); returns the
+    streamed samples/s, the collisions and this process's peak RSS (bytes)."""
+    from jaxscp.montecarlo import stream
+    from jaxscp.study import load_study
+
+    study = load_study(STUDY)
+    scenario = study.scenario
+    data = np.load(nominal_npz)
+    plant = rollout.make_plant(scenario, 20, (1,))
+    ref = rollout.reference(scenario, data["x"], data["u"])
+    src = rollout.PolicySource(scenario=scenario, lqr_gains=tracking_gains(scenario, study.lqr))
+    flights = {"lqr": (ref, rollout.POLICIES["lqr"](src, jnp.float64), False)}
+    spec = WindSpec(
+        w_max=1.0, axes=(1,), n_intervals=scenario.n_intervals, n_substeps=20, dt=scenario.dt
+    )
+    key = jax.random.key(0)
+
+    def batch(idx):
+        return sample_wind(key, jnp.asarray(idx), "piecewise_interval", spec), jnp.zeros(
+            (len(idx), 6)
+        )
+
+    stream.stream(plant, flights, batch, chunk, chunk)  # compile
+    t0 = time.perf_counter()
+    out = stream.stream(plant, flights, batch, n, chunk)["lqr"]
+    rate = n / (time.perf_counter() - t0)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+    return {"samples_per_s": rate, "collisions": int(out.summary.collisions), "peak_rss": peak}
+
+
+_CHILD = (
+    "import sys, json, jax; jax.config.update('jax_enable_x64', True); "
+    "from jaxscp.bench import stream_child; "
+    "print(json.dumps(stream_child(int(sys.argv[1]), int(sys.argv[2]), sys.argv[3])))"
+)
+
+
+def _stream_rows(
+    nominal: Trajectory,
+    sizes: tuple[int, int],
+    tags: tuple[str, str],
+    chunk: int,
+    evaluate_rate: tuple[str, float],
+) -> list[tuple]:
+    """Peak RSS of the streamed brute force at two sample counts, each in its own process, and
+    its rollouts/s at the larger against the in-memory evaluator's (`evaluate_rate`)."""
+    env = dict(os.environ)
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(name, "1")
+    found = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = str(Path(tmp) / "nominal.npz")
+        np.savez(path, x=np.asarray(nominal.x), u=np.asarray(nominal.u))
+        for n in sizes:
+            done = subprocess.run(
+                [sys.executable, "-c", _CHILD, str(n), str(chunk), path],
+                capture_output=True,
+                text=True,
+                env=env,
+                check=False,
+            )
+            if done.returncode:
+                raise RuntimeError(
+                    f"bench: streamed child ({n} samples) failed: {done.stderr[-2000:]}"
+                )
+            found[n] = json.loads(done.stdout.strip().splitlines()[-1])
+    (small, large), (tag_small, tag_large) = sizes, tags
+    mib = 2.0**20
+    base = f"stream_peak_rss_mib_{tag_small}"
+    rss_small, rss_large = found[small]["peak_rss"] / mib, found[large]["peak_rss"] / mib
+    rate = found[large]["samples_per_s"]
+    name, value = evaluate_rate
+    return [
+        (
+            f"stream_peak_rss_mib_{tag_large}",
+            rss_large,
+            "MiB",
+            base,
+            rss_small,
+            rss_large / rss_small,
+        ),
+        (base, rss_small, "MiB", "", np.nan, np.nan),
+        (f"lqr_stream_per_s_{tag_large}", rate, "samples/s", name, value, rate / value),
+        (
+            f"lqr_stream_per_s_{tag_small}",
+            found[small]["samples_per_s"],
+            "samples/s",
+            "",
+            np.nan,
+            np.nan,
+        ),
+    ]
 
 
 def receding_bench_rows(
@@ -329,6 +434,12 @@ def run_bench(results_root: Path, quick: bool) -> Path:
     for name, value in rows:
         table.append((name, value, "samples/s", "", np.nan, np.nan))
     table.extend(exact_rows)
+    # streamed brute force: peak RSS flat in the sample count, each size in its own process
+    sizes, tags = (
+        ((1_000, 20_000), ("1e3", "2e4")) if quick else ((100_000, 10_000_000), ("1e5", "1e7"))
+    )
+    evaluated = next(r for r in exact_rows if r[0] == f"lqr_evaluate_per_s_{tag_large}_exact")
+    table.extend(_stream_rows(nominal, sizes, tags, chunk, (evaluated[0], evaluated[1])))
     if not quick:  # batched tracking-style SCP against cvxpy one problem at a time
         from jaxscp.batched.bench import tracking_bench_rows
 
