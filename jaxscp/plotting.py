@@ -34,6 +34,14 @@ def draw_obstacles(ax, scenario: Scenario, plane: str = "xy", margin: float = 0.
     ax.grid(alpha=0.3)
 
 
+def scene_limits(scenario: Scenario, axis: int, pad: float = 1.0) -> tuple[float, float]:
+    """The span (m) along `axis` of the start, the goal and every obstacle, padded by `pad`."""
+    ends = [scenario.x_init[axis], scenario.x_final[axis]]
+    for s in scenario.obstacles:
+        ends += [s.center[axis] - s.radius, s.center[axis] + s.radius]
+    return min(ends) - pad, max(ends) + pad
+
+
 def _path(scenario: Scenario, traj: Trajectory) -> np.ndarray:
     return dense_states(scenario, traj.x, traj.u, 20)[1]
 
@@ -47,7 +55,7 @@ def nominal_figures(scenario: Scenario, nominal: Trajectory, folder: Path) -> No
         draw_obstacles(ax, scenario, plane)
         ax.plot(path[:, 0], path[:, j], "-", color="tab:blue", lw=1.5, label="continuous path")
         ax.plot(x[:, 0], x[:, j], "o", color="tab:blue", ms=4, label="nodes")
-        ax.set_xlim(-11, 11)
+        ax.set_xlim(*scene_limits(scenario, 0))
     axes[0].set_title("Nominal SCP trajectory (obstacle sections through their centres)")
     axes[0].legend(loc="upper left", fontsize=8)
     fig.tight_layout()
@@ -72,9 +80,11 @@ def nominal_figures(scenario: Scenario, nominal: Trajectory, folder: Path) -> No
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")
-    ax.set_box_aspect((20, 6, 6))
-    ax.set_ylim(-3, 3)
-    ax.set_zlim(-3, 3)
+    limits = [scene_limits(scenario, i, pad=0.3) for i in range(3)]
+    half = max(max(abs(a), abs(b)) for a, b in limits[1:])  # y and z: one symmetric range
+    ax.set_ylim(-half, half)
+    ax.set_zlim(-half, half)
+    ax.set_box_aspect((limits[0][1] - limits[0][0], 2 * half, 2 * half))
     ax.set_title("Nominal SCP trajectory")
     fig.tight_layout()
     fig.savefig(folder / "nominal_3d.png", dpi=130)
@@ -94,7 +104,7 @@ def flights_figure(
         draw_obstacles(ax, scenario, plane, margin)
         for label, p in paths.items():
             ax.plot(p[:, 0], p[:, j], lw=1.3, label=label)
-        ax.set_xlim(-11, 11)
+        ax.set_xlim(*scene_limits(scenario, 0))
     axes[0].set_title(title)
     axes[0].legend(loc="upper left", fontsize=7, ncol=2)
     fig.tight_layout()

@@ -142,3 +142,13 @@ def test_bad_arguments_are_named():
     with pytest.raises(js.ConfigError, match="nominal: needs 21 nodes"):
         js.evaluate({"x": js.Affine.open_loop(scenario)}, scenario, nominal, wind=wind)
     assert jax.config.read("jax_enable_x64")  # the tests run in float64 (conftest)
+
+
+def test_figure_limits_follow_the_scenario(example):
+    from jaxscp.plotting import scene_limits
+
+    paper, mine = js.preset("paper"), example["scenario"]
+    assert scene_limits(paper, 0) == (-11.0, 11.0)  # start -10, goal 10, padded by 1 m
+    # the README's scene: start -6, goal 6, spheres reaching -3 and 3.7 in x, 1.8 in y
+    assert scene_limits(mine, 0, pad=0.0) == (-6.0, 6.0)
+    assert scene_limits(mine, 1, pad=0.0) == pytest.approx((-1.5, 1.8))

@@ -9,7 +9,7 @@ import numpy as np
 from jaxscp.config import Scenario
 from jaxscp.dynamics import dense_states
 from jaxscp.funnel.synthesis import Funnel
-from jaxscp.plotting import draw_obstacles, plt
+from jaxscp.plotting import draw_obstacles, plt, scene_limits
 
 PLANES = {"xy": (0, 1), "xz": (0, 2)}
 
@@ -38,7 +38,7 @@ def funnel_figures(scenario: Scenario, funnel: Funnel, folder: Path) -> list[Pat
         ax.plot(path[:, i], path[:, j], "-", color="tab:blue", lw=1.2, label="nominal path")
         ax.plot(funnel.x_nom[:, i], funnel.x_nom[:, j], "o", color="tab:blue", ms=3)
         ax.plot([], [], color="tab:orange", label=r"projection of $E_k$ ($Q_{pp}/c_k$)")
-        ax.set_xlim(-12.5, 12.5)
+        ax.set_xlim(*scene_limits(scenario, 0, pad=2.5))
         ax.set_title(
             f"Funnel ({funnel.label}, {status}): wind <= {funnel.w_max:.3g} along the wind axes, "
             f"{funnel.channel} channel, {funnel.wind_class} class; {plane} projection"

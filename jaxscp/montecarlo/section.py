@@ -790,7 +790,7 @@ def _flights_figure(plt, plotting, scenario, cfg, name, paths, hits, nom, worst,
     ax.plot(nom[:, 0], nom[:, 1], "k--", lw=1.0, label="nominal nodes")
     if worst is not None:
         ax.plot(worst[:, 0], worst[:, 1], color="k", lw=1.6, label="adversarial worst")
-    ax.set_xlim(-11, 11)
+    ax.set_xlim(*plotting.scene_limits(scenario, 0))
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title(
         f"{name}: {len(paths)} flights, wind {cfg.wind_classes[0]}, |w| <= {cfg.w_max} "
