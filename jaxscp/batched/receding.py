@@ -1,0 +1,879 @@
+"""Receding-horizon SCP (`jaxscp.strategies.replanning.RecedingScp`: plain, half-space walls,
+WARC) flown in closed loop over a batch of winds, in JAX.
+
+At node k every sample re-solves the SCP over its remaining horizon R = N - k from its observed
+state, its first force fixed to the one the ramp has reached and its last at u_final, linearised
+about its own previous plan (warm start: that plan shifted one stage, the observed state in
+front), iterating convex subproblems to the stopping test of `jaxscp.scp.converged`. Each
+subproblem is the one `jaxscp.scp.ConvexSubproblem` builds (trust, fuel, l1 virtual control,
+squared obstacle slack at the nodes and `points_per_interval` inner points, l1 trust region,
+boxes, wall slack, the goal as a hard constraint or as the exact l1 penalty), written in stage
+form: stage i holds s_i = (X_i, U_i) (9,), every row couples stages i and i + 1 only,
+
+    minimise  sum_i 1/2 s_i' P_i s_i + q_i' s_i + g(r),   r_i = G0_i s_i + G1_i s_{i+1} + c_i,
+
+with g separable over row blocks, each with a closed-form prox: dynamics and an exact goal
+(soft threshold), fuel (block soft threshold: the second-order cone, exactly), trust region
+(projection on the l1 ball), boxes and a hard goal (clip), obstacles (squared hinge), walls
+(hinge). Fixed entries (X_0, U_0, U_R, state components pinned by equal bounds, the stages
+past R of the padded horizon) are held at their values. Every matrix is per sample, so every
+sample factorises its own P + A' H A, which is block tridiagonal: a block Cholesky
+factorisation over the stages (9 x 9 blocks, unrolled into scalar operations that vectorise
+across samples) replaces a dense one, for ADMM's x-update and for the active-set Newton polish
+alike. ADMM (relaxation alpha, per-block penalties rho) finds the active set, the safeguarded
+polish of `jaxscp.batched.qp` (two chains of Newton steps on the active-set model, each point
+scored by its optimality residuals, only a better one kept) brings the pair to 1e-9, and a pair
+still above tolerance after `retry_rounds` rounds of more ADMM iterations and polish fails the
+re-solve, as a solver failure does in the cvxpy engine.
+
+Per node and sample the status is one of STATUSES: 'ok' (converged), 'virtual_control'
+(settled with virtual control), 'max_iterations', 'solver_failed' (a subproblem did not reach
+tolerance; the previous plan is flown) and 'infeasible' (the observed state lies outside the
+state box, where Clarabel reports infeasibility; the previous plan is flown). Horizons are
+padded to N stages, so one `lax.scan` runs over the nodes, vmapped over samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxscp.batched.qp import project_l1_ball
+from jaxscp.config import Scenario, ScpConfig
+from jaxscp.dynamics import NU, NX, foh_map, intra_interval_maps
+from jaxscp.simulate import SubstepMaps, propagate_interval, saturate
+from jaxscp.trajectory import Trajectory
+
+NS = NX + NU  # entries per stage, s_i = (X_i, U_i)
+BIG = 1.0e20  # bound of an inactive row
+STATUSES = ("ok", "virtual_control", "max_iterations", "solver_failed", "infeasible")
+OK, VIRTUAL, MAX_ITER, FAILED, INFEASIBLE = range(len(STATUSES))
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecedingSettings:
+    """Penalties, iteration budgets and tolerances of the batched receding solver."""
+
+    rho_dyn: float = 1.0e3  # dynamics and goal rows (near-equalities)
+    rho_fuel: float = 1.0
+    rho_trust: float = 1.0
+    rho_box: float = 1.0
+    rho_obs: float = 1.0e2
+    rho_wall: float = 1.0e2
+    alpha: float = 1.6  # over-relaxation
+    iterations: int = 40  # ADMM iterations per subproblem (warm-started)
+    polish_steps: int = 6  # Newton steps per polish chain (two chains)
+    retry_rounds: int = 4
+    retry_iterations: int = 150
+    sigma: float = 1.0e7  # augmented-Lagrangian penalty of the polish's equalities
+    eps_abs: float = 1.0e-9
+    eps_rel: float = 1.0e-9
+    feas_tol: float = 1.0e-7  # observed state against its box
+    chunk: int = 100  # samples per vmapped chunk
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Plant:
+    """What every sample shares: the scenario's maps, bounds, obstacles and weights."""
+
+    A: jax.Array  # (6, 6), FOH map of one interval
+    B_minus: jax.Array  # (6, 3)
+    B_plus: jax.Array  # (6, 3)
+    z: jax.Array  # (6,), gravity
+    iA: jax.Array  # (P, 3, 6), positions at the inner points
+    iB_minus: jax.Array  # (P, 3, 3)
+    iB_plus: jax.Array  # (P, 3, 3)
+    iz: jax.Array  # (P, 3)
+    frac: jax.Array  # (P,), tau / dt of the inner points
+    lo: jax.Array  # (9,), box of a stage (x_min, u_min)
+    hi: jax.Array  # (9,)
+    pinned: jax.Array  # (9,) bool, state components pinned by equal bounds
+    x_final: jax.Array  # (6,)
+    u_final: jax.Array  # (3,)
+    centers: jax.Array  # (J, 3)
+    radii: jax.Array  # (J,), m, inflated by the clearance buffer
+    tie_break: jax.Array  # (3,)
+    wall_n: jax.Array  # (W, 3)
+    wall_b: jax.Array  # (W,)
+    rho: jax.Array  # (m_s,), per row of a stage
+    warc: jax.Array  # (), 1.0: the WARC correction enters every remaining interval
+    weights: dict  # w_trust, w_fuel, w_virtual, w_terminal, w_terminal_exact, w_slack, w_wall
+    trust_radius: float = dataclasses.field(metadata=dict(static=True))
+    fix_u_final: bool = dataclasses.field(metadata=dict(static=True))
+    hard_terminal: bool = dataclasses.field(metadata=dict(static=True))
+    tol_step: float = dataclasses.field(metadata=dict(static=True))
+    tol_cost: float = dataclasses.field(metadata=dict(static=True))
+    tol_virtual: float = dataclasses.field(metadata=dict(static=True))
+    max_iterations: int = dataclasses.field(metadata=dict(static=True))
+
+
+def _layout(J: int, P: int, W: int) -> dict[str, slice]:
+    """Row blocks of a stage."""
+    sizes = [("dyn", NX), ("fuel", NU), ("trust", 3), ("box", NS), ("term", NX)]
+    sizes += [("obs", J * (1 + P)), ("wall", W)]
+    out, start = {}, 0
+    for name, n in sizes:
+        out[name] = slice(start, start + n)
+        start += n
+    out["m"] = slice(0, start)
+    return out
+
+
+def make_plant(
+    scenario: Scenario,
+    config: ScpConfig,
+    settings: RecedingSettings,
+    walls: tuple = (),
+    warc: bool = False,
+    terminal: str = "exact",
+) -> Plant:
+    """The shared data of a receding variant (walls: `jaxscp.scp.HalfSpace`s)."""
+    s = scenario
+    if s.thrust_min is not None or s.thrust_max is not None or s.tilt_max_deg is not None:
+        raise NotImplementedError("batched receding solver: no thrust or tilt constraints")
+    if config.obstacle_linearization != "signed_distance":
+        raise NotImplementedError("batched receding solver: signed-distance obstacle rows only")
+    if terminal not in ("hard", "exact"):
+        raise ValueError(f"terminal: must be 'hard' or 'exact', got {terminal!r}")
+    if s.u_final is None:
+        raise NotImplementedError("batched receding solver: needs a fixed final force")
+    step = foh_map(s)
+    Pn = config.points_per_interval
+    taus = s.dt * np.arange(1, Pn + 1) / (Pn + 1)
+    intra = intra_interval_maps(s, taus)
+    # One inert wall row when there is none: every variant shares one compiled program.
+    wall_n = np.array([w.normal for w in walls] or [(0.0, 0.0, 0.0)], float)
+    wall_b = np.array([w.offset for w in walls] or [BIG], float)
+    J, W = len(s.obstacles), len(wall_n)
+    lay = _layout(J, Pn, W)
+    rho = np.zeros(lay["m"].stop)
+    rho[lay["dyn"]] = rho[lay["term"]] = settings.rho_dyn
+    rho[lay["fuel"]] = settings.rho_fuel
+    rho[lay["trust"]] = settings.rho_trust
+    rho[lay["box"]] = settings.rho_box
+    rho[lay["obs"]] = settings.rho_obs
+    rho[lay["wall"]] = settings.rho_wall
+    lo = np.concatenate([s.x_min, s.u_min]).astype(float)
+    hi = np.concatenate([s.x_max, s.u_max]).astype(float)
+    pinned = np.concatenate([np.asarray(s.x_min) == np.asarray(s.x_max), np.zeros(NU, bool)])
+    c = config
+    f = jnp.asarray
+    return Plant(
+        A=f(step.A),
+        B_minus=f(step.B_minus),
+        B_plus=f(step.B_plus),
+        z=f(step.z),
+        iA=f(intra.A[:, :3]).reshape(Pn, 3, NX),
+        iB_minus=f(intra.B_minus[:, :3]).reshape(Pn, 3, NU),
+        iB_plus=f(intra.B_plus[:, :3]).reshape(Pn, 3, NU),
+        iz=f(intra.z[:, :3]).reshape(Pn, 3),
+        frac=f(taus / s.dt),
+        lo=f(lo),
+        hi=f(hi),
+        pinned=f(pinned),
+        x_final=f(np.asarray(s.x_final, float)),
+        u_final=f(np.asarray(s.u_final, float)),
+        centers=f(np.asarray(s.centers, float)).reshape(J, 3),
+        radii=f(np.asarray(s.radii, float) + c.clearance_buffer).reshape(J),
+        tie_break=f(np.asarray(c.tie_break_direction, float)),
+        wall_n=f(wall_n.reshape(W, 3)),
+        wall_b=f(wall_b.reshape(W)),
+        rho=f(rho),
+        weights={
+            k: f(float(getattr(c, k)))
+            for k in (
+                "w_trust",
+                "w_fuel",
+                "w_virtual",
+                "w_terminal",
+                "w_terminal_exact",
+                "w_slack",
+                "w_wall",
+            )
+        },
+        trust_radius=float(c.trust_radius),
+        fix_u_final=True,
+        hard_terminal=terminal == "hard",
+        warc=f(1.0 if warc else 0.0),
+        tol_step=float(c.tol_step),
+        tol_cost=float(c.tol_cost),
+        tol_virtual=float(c.tol_virtual),
+        max_iterations=int(c.max_iterations),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Block-tridiagonal Cholesky with unrolled 9 x 9 blocks.
+
+
+def _chol(M: jax.Array) -> jax.Array:
+    """Lower Cholesky factor of a small SPD M (n, n) in scalar operations."""
+    n = M.shape[-1]
+    L = [[jnp.zeros((), M.dtype)] * n for _ in range(n)]
+    for j in range(n):
+        d = jnp.sqrt(jnp.maximum(M[j, j] - sum((L[j][k] ** 2 for k in range(j)), 0.0), 1e-300))
+        L[j][j] = d
+        for i in range(j + 1, n):
+            L[i][j] = (M[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), 0.0)) / d
+    return jnp.stack([jnp.stack(row) for row in L])
+
+
+def _lower_solve(L: jax.Array, b: jax.Array) -> jax.Array:
+    """L^-1 b for lower-triangular L (n, n), b (n,) or (n, k)."""
+    n = L.shape[-1]
+    y = []
+    for i in range(n):
+        acc = b[i] - sum((L[i, k] * y[k] for k in range(i)), 0.0)
+        y.append(acc / L[i, i])
+    return jnp.stack(y)
+
+
+def _upper_solve(L: jax.Array, y: jax.Array) -> jax.Array:
+    """L'^-1 y for lower-triangular L (n, n), y (n,)."""
+    n = L.shape[-1]
+    x = [None] * n
+    for i in reversed(range(n)):
+        acc = y[i] - sum((L[k, i] * x[k] for k in range(i + 1, n)), 0.0)
+        x[i] = acc / L[i, i]
+    return jnp.stack(x)
+
+
+def block_factor(D: jax.Array, E: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Block Cholesky of the SPD block-tridiagonal matrix with diagonal blocks D (K, 9, 9) and
+    super-diagonal blocks E (K, 9, 9) (E_i couples stages i and i + 1; E_{K-1} unused):
+    diagonal factors L (K, 9, 9) and sub-diagonal blocks Wt (K, 9, 9), Wt_i = L_{i-1}^-1 E_{i-1}."""
+    E_prev = jnp.concatenate([jnp.zeros_like(E[:1]), E[:-1]])
+
+    def step(L_prev, inputs):
+        D_i, E_i, first = inputs
+        Wt = jnp.where(first, 0.0, _lower_solve(L_prev, E_i))
+        L = _chol(D_i - Wt.T @ Wt)
+        return L, (L, Wt)
+
+    first = jnp.arange(D.shape[0]) == 0
+    _, (L, Wt) = jax.lax.scan(step, jnp.eye(NS, dtype=D.dtype), (D, E_prev, first))
+    return L, Wt
+
+
+def block_solve(L: jax.Array, Wt: jax.Array, b: jax.Array) -> jax.Array:
+    """Solve M x = b (K, 9) with the factors of `block_factor`."""
+
+    def fwd(y_prev, inputs):
+        L_i, Wt_i, b_i = inputs
+        y = _lower_solve(L_i, b_i - Wt_i.T @ y_prev)
+        return y, y
+
+    _, y = jax.lax.scan(fwd, jnp.zeros(NS, b.dtype), (L, Wt, b))
+    Wt_next = jnp.concatenate([Wt[1:], jnp.zeros_like(Wt[:1])])
+
+    def bwd(x_next, inputs):
+        L_i, Wt_n, y_i = inputs
+        x = _upper_solve(L_i, y_i - Wt_n @ x_next)
+        return x, x
+
+    _, x = jax.lax.scan(bwd, jnp.zeros(NS, b.dtype), (L, Wt_next, y), reverse=True)
+    return x
+
+
+# ----------------------------------------------------------------------------------------------
+# The subproblem in stage form.
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Stages:
+    """One sample's subproblem; stage i is node k + i, stages past R are inert."""
+
+    G0: jax.Array  # (K, m, 9)
+    G1: jax.Array  # (K, m, 9)
+    c: jax.Array  # (K, m), fixed entries' contribution included
+    P: jax.Array  # (K, 9), diagonal
+    q: jax.Array  # (K, 9)
+    free: jax.Array  # (K, 9), 1.0 where the entry is a variable
+    s_fix: jax.Array  # (K, 9), values of the fixed entries (0 on free ones)
+    lo: jax.Array  # (K, 9), box rows
+    hi: jax.Array  # (K, 9)
+    obs_b: jax.Array  # (K, J (1 + P))
+    wall_b: jax.Array  # (K, W)
+    fuel_on: jax.Array  # (K,), 1.0 on stages 1..R-1 (the fuel rows that vary)
+    term_on: jax.Array  # (K,), 1.0 on stage R
+
+
+def _unit_normals(plant: Plant, p_ref: jax.Array, tangent: jax.Array) -> jax.Array:
+    """Push-out normals (J, n, 3) of the spheres at positions p_ref (n, 3), the tie-break of
+    `jaxscp.scp.tie_break_normal` where a position sits on a centre."""
+    d = plant.tie_break
+    tn = jnp.linalg.norm(tangent)
+    t = tangent / jnp.where(tn > 0, tn, 1.0)
+    d = jnp.where(tn > 0, d - (d @ t) * t, d)
+    alt = jnp.where(
+        jnp.abs(t[2]) < 0.9, jnp.cross(t, jnp.array([0.0, 0.0, 1.0])), jnp.cross(t, jnp.eye(3)[0])
+    )
+    d = jnp.where(jnp.linalg.norm(d) < 1e-12, alt, d)
+    d = d / jnp.linalg.norm(d)
+    diff = p_ref[None] - plant.centers[:, None]
+    dist = jnp.linalg.norm(diff, axis=-1, keepdims=True)
+    degenerate = dist < 1e-9 * plant.radii[:, None, None]
+    return jnp.where(degenerate, d, diff / jnp.where(degenerate, 1.0, dist))
+
+
+def build_stages(
+    plant: Plant, ref: jax.Array, R: jax.Array, x_obs: jax.Array, z_off: jax.Array
+) -> Stages:
+    """The subproblem linearised about the reference (K, 9) over R remaining intervals from
+    x_obs, the first force ref[0, 6:], z_off (6,) added to every interval's affine term."""
+    K = ref.shape[0]
+    Pn, J, W = plant.iA.shape[0], plant.centers.shape[0], plant.wall_n.shape[0]
+    lay = _layout(J, Pn, W)
+    m = lay["m"].stop
+    i = jnp.arange(K)
+    active = i <= R  # stages 0..R
+    interval = i < R  # intervals 0..R-1
+    inner = (i >= 1) & active
+    w = plant.weights
+
+    # Fixed entries: X_0, U_0, U_R, pinned state components, everything past R.
+    fixed = jnp.zeros((K, NS), bool)
+    fixed = fixed.at[0].set(True)
+    fixed = fixed | (plant.pinned[None] & active[:, None])
+    fixed = fixed | ((i == R)[:, None] & (jnp.arange(NS) >= NX)[None])
+    fixed = fixed | ~active[:, None]
+    s_fix = jnp.zeros((K, NS))
+    s_fix = s_fix.at[0].set(jnp.concatenate([x_obs, ref[0, NX:]]))
+    s_fix = jnp.where(plant.pinned[None] & (i >= 1)[:, None], plant.lo[None], s_fix)
+    s_fix = jnp.where(
+        ((i == R)[:, None] & (jnp.arange(NS) >= NX)[None]),
+        jnp.concatenate([jnp.zeros(NX), plant.u_final])[None],
+        s_fix,
+    )
+    s_fix = jnp.where(fixed & active[:, None], s_fix, 0.0)
+    free = (~fixed).astype(float)
+
+    G0 = jnp.zeros((K, m, NS))
+    G1 = jnp.zeros((K, m, NS))
+    c = jnp.zeros((K, m))
+    on = interval.astype(float)[:, None, None]
+    d = lay["dyn"]
+    G0 = G0.at[:, d, :NX].set(-plant.A * on).at[:, d, NX:].set(-plant.B_minus * on)
+    G1 = G1.at[:, d, :NX].set(jnp.eye(NX) * on).at[:, d, NX:].set(-plant.B_plus * on)
+    c = c.at[:, d].set(-(plant.z + z_off)[None] * on[:, :, 0])
+    fuel_on = (interval & (i >= 1)).astype(float)
+    G0 = G0.at[:, lay["fuel"], NX:].set(jnp.eye(NU) * fuel_on[:, None, None])
+    t_on = inner.astype(float)
+    G0 = G0.at[:, lay["trust"], :3].set(jnp.eye(3) * t_on[:, None, None])
+    c = c.at[:, lay["trust"]].set(-ref[:, :3] * t_on[:, None])
+    G0 = G0.at[:, lay["box"], :].set(jnp.eye(NS)[None] * free[:, :, None])
+    lo = jnp.where(free > 0, plant.lo[None], -BIG)
+    hi = jnp.where(free > 0, plant.hi[None], BIG)
+    term_on = (i == R).astype(float)
+    G0 = G0.at[:, lay["term"], :NX].set(jnp.eye(NX) * term_on[:, None, None])
+    c = c.at[:, lay["term"]].set(-plant.x_final[None] * term_on[:, None])
+
+    # Obstacle rows at nodes 1..R and at the inner points of intervals 0..R-1 (a . p >= b).
+    x_r, u_r = ref[:, :NX], ref[:, NX:]
+    u_next = jnp.concatenate([u_r[1:], u_r[-1:]])
+    off = plant.iz[:, None, :] + plant.frac[:, None, None] * z_off[None, None, :3]  # (P, 1, 3)
+    p_in = (
+        jnp.einsum("pab,kb->pka", plant.iA, x_r)
+        + jnp.einsum("pab,kb->pka", plant.iB_minus, u_r)
+        + jnp.einsum("pab,kb->pka", plant.iB_plus, u_next)
+        + off
+    )  # (P, K, 3)
+    p_all = jnp.concatenate([x_r[None, :, :3], p_in])  # (1 + P, K, 3)
+    tangent = plant.x_final[:3] - x_obs[:3]
+    normal = _unit_normals(plant, p_all.reshape(-1, 3), tangent).reshape(J, 1 + Pn, K, 3)
+    a = normal / plant.radii[:, None, None, None]  # (J, 1 + P, K, 3)
+    b = 1.0 + jnp.einsum("jpka,ja->jpk", normal, plant.centers) / plant.radii[:, None, None]
+    b = b - jnp.concatenate(
+        [jnp.zeros((J, 1, K)), jnp.einsum("jpka,pza->jpk", a[:, 1:], off)], axis=1
+    )
+    node_on = inner.astype(float)
+    row_on = jnp.concatenate(
+        [node_on[None], jnp.broadcast_to(interval.astype(float), (Pn, K))]
+    )  # (1 + P, K)
+    g0_node = jnp.zeros((J, 1, K, NS)).at[..., :3].set(a[:, :1])
+    g0_in = jnp.concatenate(
+        [
+            jnp.einsum("jpka,pab->jpkb", a[:, 1:], plant.iA),
+            jnp.einsum("jpka,pab->jpkb", a[:, 1:], plant.iB_minus),
+        ],
+        axis=-1,
+    )
+    g1_in = jnp.concatenate(
+        [jnp.zeros((J, Pn, K, NX)), jnp.einsum("jpka,pab->jpkb", a[:, 1:], plant.iB_plus)],
+        axis=-1,
+    )
+    g0_obs = jnp.concatenate([g0_node, g0_in], axis=1) * row_on[None, :, :, None]
+    g1_obs = jnp.concatenate([jnp.zeros((J, 1, K, NS)), g1_in], axis=1) * row_on[None, :, :, None]
+    to_rows = lambda v: jnp.moveaxis(v.reshape(J * (1 + Pn), K, *v.shape[3:]), 1, 0)  # noqa: E731
+    G0 = G0.at[:, lay["obs"]].set(to_rows(g0_obs))
+    G1 = G1.at[:, lay["obs"]].set(to_rows(g1_obs))
+    obs_b = jnp.where(to_rows(row_on[None].repeat(J, 0)) > 0, to_rows(b), -BIG)
+
+    # Walls n . p <= b + eps at nodes 1..R.
+    G0 = G0.at[:, lay["wall"], :3].set(plant.wall_n[None] * node_on[:, None, None])
+    wall_b = jnp.where(node_on[:, None] > 0, plant.wall_b[None], BIG)
+
+    # Objective: trust on every stage 0..R, the squared goal term at stage R.
+    P = jnp.where(active[:, None], 2.0 * w["w_trust"], 1.0) * jnp.ones((K, NS))
+    q = jnp.where(active[:, None], -2.0 * w["w_trust"] * ref, 0.0)
+    term = (term_on[:, None] * (jnp.arange(NS) < NX)[None]).astype(float)
+    P = P + 2.0 * w["w_terminal"] * term
+    q = q - 2.0 * w["w_terminal"] * term * jnp.concatenate([plant.x_final, jnp.zeros(NU)])
+    # Fixed entries enter the rows as constants.
+    s_next = jnp.concatenate([s_fix[1:], jnp.zeros_like(s_fix[:1])])
+    c = c + jnp.einsum("kmn,kn->km", G0, s_fix) + jnp.einsum("kmn,kn->km", G1, s_next)
+    G0 = G0 * free[:, None, :]
+    G1 = G1 * jnp.concatenate([free[1:], jnp.zeros_like(free[:1])])[:, None, :]
+    return Stages(
+        G0=G0,
+        G1=G1,
+        c=c,
+        P=P,
+        q=q * free,
+        free=free,
+        s_fix=s_fix,
+        lo=lo,
+        hi=hi,
+        obs_b=obs_b,
+        wall_b=wall_b,
+        fuel_on=fuel_on,
+        term_on=term_on,
+    )
+
+
+def rows(st: Stages, x: jax.Array) -> jax.Array:
+    """r = A x + c (K, m) for the free part x (K, 9)."""
+    x_next = jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])
+    return jnp.einsum("kmn,kn->km", st.G0, x) + jnp.einsum("kmn,kn->km", st.G1, x_next) + st.c
+
+
+def rows_T(st: Stages, y: jax.Array) -> jax.Array:
+    """A' y (K, 9)."""
+    a = jnp.einsum("kmn,km->kn", st.G0, y)
+    b = jnp.einsum("kmn,km->kn", st.G1, y)
+    return a + jnp.concatenate([jnp.zeros_like(b[:1]), b[:-1]])
+
+
+def _assemble(st: Stages, h: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Blocks of P + A' diag(h) A, fixed entries replaced by identity rows and columns."""
+    D = jnp.einsum("kmn,km,kmo->kno", st.G0, h, st.G0) + jax.vmap(jnp.diag)(st.P)
+    D1 = jnp.einsum("kmn,km,kmo->kno", st.G1, h, st.G1)
+    D = D + jnp.concatenate([jnp.zeros_like(D1[:1]), D1[:-1]])
+    E = jnp.einsum("kmn,km,kmo->kno", st.G0, h, st.G1)
+    return D, E
+
+
+def _dirichlet(st: Stages, D: jax.Array, E: jax.Array) -> tuple[jax.Array, jax.Array]:
+    f = st.free
+    f_next = jnp.concatenate([f[1:], jnp.zeros_like(f[:1])])
+    D = D * f[:, :, None] * f[:, None, :] + jax.vmap(jnp.diag)(1.0 - f)
+    E = E * f[:, :, None] * f_next[:, None, :]
+    return D, E
+
+
+def _blocks(plant: Plant, v: jax.Array) -> dict[str, jax.Array]:
+    J, Pn, W = plant.centers.shape[0], plant.iA.shape[0], plant.wall_n.shape[0]
+    return {k: v[..., s] for k, s in _layout(J, Pn, W).items() if k != "m"}
+
+
+def prox(plant: Plant, st: Stages, v: jax.Array) -> jax.Array:
+    """prox of g / rho at v (K, m)."""
+    b, rho, w = _blocks(plant, v), _blocks(plant, plant.rho), plant.weights
+    t = w["w_virtual"] / rho["dyn"]
+    dyn = jnp.sign(b["dyn"]) * jnp.maximum(jnp.abs(b["dyn"]) - t, 0.0)
+    f = b["fuel"]
+    norm = jnp.linalg.norm(f, axis=-1, keepdims=True)
+    tf = w["w_fuel"] / rho["fuel"][0]
+    f = f * jnp.maximum(0.0, 1.0 - tf / jnp.maximum(norm, 1e-300))
+    trust = project_l1_ball(b["trust"], plant.trust_radius)
+    box = jnp.clip(b["box"], st.lo, st.hi)
+    if plant.hard_terminal:
+        term = jnp.zeros_like(b["term"])
+    else:
+        tt = w["w_terminal_exact"] / rho["term"]
+        term = jnp.sign(b["term"]) * jnp.maximum(jnp.abs(b["term"]) - tt, 0.0)
+    r_o, w2 = rho["obs"], 2.0 * w["w_slack"]
+    o = b["obs"]
+    obs = jnp.where(o >= st.obs_b, o, (r_o * o + w2 * st.obs_b) / (r_o + w2))
+    tw = w["w_wall"] / rho["wall"]
+    wl = b["wall"]
+    wall = jnp.where(wl <= st.wall_b, wl, jnp.maximum(wl - tw, st.wall_b))
+    return jnp.concatenate([dyn, f, trust, box, term, obs, wall], axis=-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# ADMM and the safeguarded polish.
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Pair:
+    """A primal-dual pair: the free part x (K, 9), row values z and multipliers y (K, m)."""
+
+    x: jax.Array
+    z: jax.Array
+    y: jax.Array
+
+
+def _score(plant: Plant, st: Stages, x: jax.Array, y: jax.Array, s: RecedingSettings):
+    r = rows(st, x)
+    prim = jnp.max(jnp.abs(r - prox(plant, st, r + y / plant.rho)))
+    Px, Aty = st.P * x, rows_T(st, y)
+    dual = jnp.max(jnp.abs((Px + st.q + Aty) * st.free))
+    sp = jnp.maximum(jnp.max(jnp.abs(r)), 1.0)
+    sd = jnp.maximum(
+        jnp.max(jnp.abs(jnp.concatenate([Px, Aty, st.q]) * jnp.tile(st.free, (3, 1)))), 1.0
+    )
+    score = jnp.maximum(prim / (s.eps_abs + s.eps_rel * sp), dual / (s.eps_abs + s.eps_rel * sd))
+    return jnp.where(jnp.isfinite(score), score, jnp.inf)
+
+
+def _model(plant: Plant, st: Stages, x: jax.Array, y: jax.Array, s: RecedingSettings, dyn_equal):
+    """The active-set model at the pair (x, y): a function giving its gradient in row space
+    at row values r, its diagonal row curvature h, and the extra stage blocks (fuel Hessian,
+    trust faces) at x."""
+    sig, w = s.sigma, plant.weights
+    r = rows(st, x)
+    v = _blocks(plant, r + y / plant.rho)
+    yb = _blocks(plant, y)
+    rho = _blocks(plant, plant.rho)
+    eq_dyn = (jnp.abs(v["dyn"]) * rho["dyn"] <= w["w_virtual"]) | dyn_equal
+    if plant.hard_terminal:
+        eq_term = jnp.ones_like(v["term"], bool)
+    else:
+        eq_term = jnp.abs(v["term"]) * rho["term"] <= w["w_terminal_exact"]
+    target = jnp.clip(v["box"], st.lo, st.hi)
+    at = target != v["box"]
+    below = v["obs"] < st.obs_b
+    tw = w["w_wall"] / rho["wall"]
+    w_eq = (v["wall"] > st.wall_b) & (v["wall"] < st.wall_b + tw)
+    w_lin = v["wall"] >= st.wall_b + tw
+    face = jnp.sign(project_l1_ball(v["trust"], plant.trust_radius))
+    t_on = jnp.sum(jnp.abs(v["trust"]), axis=-1) > plant.trust_radius
+    mu = jnp.sum(face * yb["trust"], axis=-1) / jnp.maximum(jnp.sum(face**2, axis=-1), 1.0)
+    w_term = w["w_terminal_exact"]
+
+    def grad_rows(r):
+        b = _blocks(plant, r)
+        f = b["fuel"]
+        fn = jnp.linalg.norm(f, axis=-1, keepdims=True)
+        excess = jnp.sum(face * b["trust"], axis=-1) - plant.trust_radius
+        return jnp.concatenate(
+            [
+                jnp.where(eq_dyn, yb["dyn"] + sig * b["dyn"], w["w_virtual"] * jnp.sign(v["dyn"])),
+                w["w_fuel"] * f / jnp.maximum(fn, 1e-300) * (fn > 0),
+                jnp.where(t_on, mu + sig * excess, 0.0)[..., None] * face,
+                jnp.where(at, yb["box"] + sig * (b["box"] - target), 0.0),
+                jnp.where(eq_term, yb["term"] + sig * b["term"], w_term * jnp.sign(v["term"])),
+                jnp.where(below, -2.0 * w["w_slack"] * (st.obs_b - b["obs"]), 0.0),
+                jnp.where(w_eq, yb["wall"] + sig * (b["wall"] - st.wall_b), w["w_wall"] * w_lin),
+            ],
+            axis=-1,
+        )
+
+    K = x.shape[0]
+    h = jnp.concatenate(
+        [
+            jnp.where(eq_dyn, sig, 0.0),
+            jnp.zeros((K, NU + 3)),
+            jnp.where(at, sig, 0.0),
+            jnp.where(eq_term, sig, 0.0),
+            jnp.where(below, 2.0 * w["w_slack"], 0.0),
+            jnp.where(w_eq, sig, 0.0),
+        ],
+        axis=-1,
+    )
+    f = _blocks(plant, r)["fuel"]
+    fn = jnp.maximum(jnp.linalg.norm(f, axis=-1, keepdims=True), 1e-300)
+    uh = f / fn
+    h_fuel = w["w_fuel"] * (jnp.eye(NU) - uh[:, :, None] * uh[:, None, :]) / fn[:, :, None]
+    h_fuel = h_fuel * st.fuel_on[:, None, None]
+    lay = _layout(plant.centers.shape[0], plant.iA.shape[0], plant.wall_n.shape[0])
+    wt = jnp.einsum("ka,kan->kn", face, st.G0[:, lay["trust"]])
+    extra = sig * t_on[:, None, None] * wt[:, :, None] * wt[:, None, :]
+    extra = extra.at[:, NX:, NX:].add(h_fuel)  # fuel rows are U_i itself
+    return grad_rows, h, extra
+
+
+def _polish_step(plant: Plant, st: Stages, x, y, s: RecedingSettings, dyn_equal: jax.Array):
+    """One Newton step on the active set of (x, y); the new x and duals. `dyn_equal`: every
+    dynamics row held at zero, whatever the pair says (the second chain's first step)."""
+    grad_rows, h, extra = _model(plant, st, x, y, s, dyn_equal)
+    D, E = _assemble(st, h)
+    D, E = _dirichlet(st, D + extra, E)
+    L, Wt = block_factor(D, E)
+    g = (st.P * x + st.q + rows_T(st, grad_rows(rows(st, x)))) * st.free
+    x_new = x - block_solve(L, Wt, g) * st.free
+    return x_new, grad_rows(rows(st, x_new))
+
+
+def _keep_better(best, x, y, score):
+    better = score < best[2]
+    return (
+        jnp.where(better, x, best[0]),
+        jnp.where(better, y, best[1]),
+        jnp.minimum(score, best[2]),
+    )
+
+
+def _polish(plant, st, x, y, s: RecedingSettings, best):
+    P = s.polish_steps
+
+    def step(carry):
+        j, xp, yp, best, _ = carry
+        settled = best[2] <= 1.0
+        restart = (j % P) == 0
+        xp, yp = jnp.where(restart, x, xp), jnp.where(restart, y, yp)
+        xp, yp = _polish_step(plant, st, xp, yp, s, dyn_equal=j == P)
+        best = _keep_better(best, xp, yp, _score(plant, st, xp, yp, s))
+        return j + 1, xp, yp, best, settled
+
+    def pending(carry):
+        j, _, _, _, settled = carry
+        return (j < 2 * P) & ~settled
+
+    start = (jnp.asarray(0), x, y, best, jnp.asarray(False))
+    return jax.lax.while_loop(pending, step, start)[3]
+
+
+def solve_qp(plant: Plant, st: Stages, start: Pair, s: RecedingSettings) -> tuple[Pair, jax.Array]:
+    """ADMM from `start`, the safeguarded polish, retries; the best pair and whether it is
+    within tolerance."""
+    D, E = _dirichlet(st, *_assemble(st, jnp.broadcast_to(plant.rho, st.c.shape)))
+    L, Wt = block_factor(D, E)
+    rho = plant.rho
+
+    def x_step(z, y):
+        return block_solve(L, Wt, (rows_T(st, rho * (z - st.c) - y) - st.q) * st.free) * st.free
+
+    def iterate(_, zy):
+        z, y = zy
+        x = x_step(z, y)
+        r = s.alpha * rows(st, x) + (1 - s.alpha) * z
+        z = prox(plant, st, r + y / rho)
+        return z, y + rho * (r - z)
+
+    def round_(carry):
+        z, y, best, rounds = carry
+        n_iter = jnp.where(rounds == 0, s.iterations, s.retry_iterations)
+        z, y = jax.lax.fori_loop(0, n_iter, iterate, (z, y))
+        x = x_step(z, y)
+        best = _keep_better(best, x, y, _score(plant, st, x, y, s))
+        return z, y, _polish(plant, st, x, y, s, best), rounds + 1
+
+    def pending(carry):
+        _, _, best, rounds = carry
+        return (rounds == 0) | ((rounds <= s.retry_rounds) & (best[2] > 1.0))
+
+    x0 = start.x * st.free
+    y0 = start.y
+    z0 = prox(plant, st, rows(st, x0) + y0 / rho)
+    best = (x0, y0, _score(plant, st, x0, y0, s))
+    _, _, best, _ = jax.lax.while_loop(pending, round_, (z0, y0, best, jnp.asarray(0)))
+    x, y, score = best
+    # Box rows are unit rows on x: move x onto its bounds (by at most the primal tolerance).
+    x = jnp.clip(x, st.lo, st.hi) * st.free
+    return Pair(x=x, z=rows(st, x), y=y), score <= 1.0
+
+
+# ----------------------------------------------------------------------------------------------
+# SCP at one node, and the closed loop.
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class NodeResult:
+    plan: jax.Array  # (K, 9), the plan (stage 0 = this node); the reference if failed
+    pair: Pair  # the last subproblem's pair (warm start of the next node)
+    status: jax.Array  # (), int, index into STATUSES
+    iterations: jax.Array  # (), SCP iterations run
+    has_plan: jax.Array  # (), bool
+
+
+def scp_node(
+    plant: Plant,
+    guess: jax.Array,
+    R: jax.Array,
+    x_obs: jax.Array,
+    z_off: jax.Array,
+    start: Pair,
+    s: RecedingSettings,
+) -> NodeResult:
+    """SCP over R intervals from x_obs, from the guess (K, 9) (its U_0 the fixed first force),
+    to the stopping test of `jaxscp.scp.converged` (one sample)."""
+    K = guess.shape[0]
+    active = (jnp.arange(K) <= R)[:, None]
+    interval = jnp.arange(K) < R
+
+    def body(carry):
+        it, ref, full_x, y, fuel_prev, _, _, _ = carry
+        st = build_stages(plant, ref, R, x_obs, z_off)
+        start = Pair(x=(full_x - st.s_fix) * st.free, z=jnp.zeros_like(y), y=y)
+        pair, ok = solve_qp(plant, st, start, s)
+        new = pair.x + st.s_fix
+        step = jnp.max(jnp.where(active, jnp.abs(new - ref), 0.0))
+        virtual = jnp.sum(jnp.abs(_blocks(plant, rows(st, pair.x))["dyn"]))
+        fuel = jnp.sum(jnp.linalg.norm(new[:, NX:], axis=-1) * interval)
+        change = jnp.abs(fuel_prev - fuel) / jnp.maximum(jnp.abs(fuel), 1e-12)
+        conv = (virtual <= plant.tol_virtual) & (
+            (step <= plant.tol_step) | ((it >= 1) & (change <= plant.tol_cost))
+        )
+        settled = step <= plant.tol_step
+        status = jnp.where(conv, OK, jnp.where(settled, VIRTUAL, MAX_ITER))
+        status = jnp.where(ok, status, FAILED)
+        return it + 1, jnp.where(ok, new, ref), new, pair.y, fuel, status, conv | settled, ~ok
+
+    def pending(carry):
+        it, *_, done, failed = carry
+        return (it < plant.max_iterations) & ~done & ~failed
+
+    nan = jnp.asarray(jnp.nan, guess.dtype)
+    init = (jnp.asarray(0), guess, start.x, start.y, nan, jnp.asarray(MAX_ITER), False, False)
+    it, plan, full_x, y, _, status, _, failed = jax.lax.while_loop(pending, body, init)
+    pair = Pair(x=full_x, z=jnp.zeros_like(y), y=y)
+    infeasible = ~jnp.all(
+        (x_obs >= plant.lo[:NX] - s.feas_tol) & (x_obs <= plant.hi[:NX] + s.feas_tol)
+    )
+    status = jnp.where(infeasible, INFEASIBLE, status)
+    has_plan = ~failed & ~infeasible
+    return NodeResult(
+        plan=jnp.where(has_plan, plan, guess),
+        pair=pair,
+        status=status,
+        iterations=it,
+        has_plan=has_plan,
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class RecedingFlights:
+    """Closed-loop flights of a batch of n samples over N intervals with S sub-steps."""
+
+    x: jax.Array  # (n, N + 1, 6), node states
+    u_start: jax.Array  # (n, N, 3), N, applied (saturated) ramp start
+    u_end: jax.Array  # (n, N, 3), N, applied ramp end
+    path: jax.Array  # (n, N * S + 1, 6), states at every sub-step boundary, the start included
+    saturated: jax.Array  # (n,), bool
+    status: jax.Array  # (n, N), int, index into STATUSES
+    iterations: jax.Array  # (n, N), SCP iterations per node
+    plans: jax.Array | None  # (n, N, N + 1, 9), each node's plan (stage 0 = that node), padded
+
+    @property
+    def ok(self) -> jax.Array:
+        return jnp.all(self.status == OK, axis=-1)
+
+
+def _shift(a: jax.Array) -> jax.Array:
+    return jnp.concatenate([a[1:], a[-1:]])
+
+
+def fly_one(
+    plant: Plant,
+    nominal: jax.Array,
+    x0: jax.Array,
+    wind: jax.Array,
+    maps: SubstepMaps,
+    s: RecedingSettings,
+):
+    """One sample's flight through wind (N, S, 3); nominal (N + 1, 9) the plan at node 0."""
+    N = wind.shape[0]
+    K = N + 1
+    m = plant.rho.shape[0]
+
+    def body(carry, xs):
+        x, plan, pair, correction = carry
+        k, w = xs
+        R = N - k
+        correction = correction + plant.warc * (x - plan[0, :NX])  # stays 0 without WARC
+        z_off = correction
+        guess = plan.at[0, :NX].set(x)
+        res = scp_node(plant, guess, R, x, z_off, pair, s)
+        flown = jnp.where(res.has_plan, res.plan, plan)
+        u_a, sat_a = saturate(flown[0, NX:], maps)
+        u_b, sat_b = saturate(flown[1, NX:], maps)
+        states = propagate_interval(x, u_a, u_b, w, maps)
+        nxt_pair = Pair(
+            x=_shift(res.pair.x), z=_shift(res.pair.z), y=_shift(res.pair.y).at[-1].set(0.0)
+        )
+        carry = (states[-1], _shift(flown), nxt_pair, correction)
+        return carry, (u_a, u_b, sat_a | sat_b, states, res.status, res.iterations, flown)
+
+    start = Pair(x=nominal, z=jnp.zeros((K, m)), y=jnp.zeros((K, m)))
+    carry = (x0, nominal, start, jnp.zeros(NX))
+    _, (u_a, u_b, sat, states, status, iters, plans) = jax.lax.scan(
+        body, carry, (jnp.arange(N), wind)
+    )
+    S = states.shape[1]
+    return RecedingFlights(
+        x=jnp.concatenate([x0[None], states[:, -1]]),
+        u_start=u_a,
+        u_end=u_b,
+        path=jnp.concatenate([x0[None], states.reshape(N * S, -1)]),
+        saturated=jnp.any(sat),
+        status=status,
+        iterations=iters,
+        plans=plans,
+    )
+
+
+@partial(jax.jit, static_argnames=("settings", "keep_plans"))
+def fly_batch(
+    plant: Plant,
+    nominal: jax.Array,
+    x0: jax.Array,
+    wind: jax.Array,
+    maps: SubstepMaps,
+    settings: RecedingSettings,
+    keep_plans: bool = False,
+) -> RecedingFlights:
+    """`fly_one` vmapped over winds (n, N, S, 3), in chunks of `settings.chunk` samples, the
+    sample axis split across the visible devices."""
+    n = wind.shape[0]
+    size = min(settings.chunk, n)
+    pad = -n % size
+    w_all = jnp.concatenate([wind, jnp.broadcast_to(wind[-1:], (pad, *wind.shape[1:]))])
+
+    def one(w_c):
+        out = jax.vmap(fly_one, in_axes=(None, None, None, 0, None, None))(
+            plant, nominal, x0, w_c, maps, settings
+        )
+        if not keep_plans:
+            out = dataclasses.replace(out, plans=None)
+        return out
+
+    out = jax.lax.map(one, w_all.reshape(-1, size, *wind.shape[1:]))
+    return jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:])[:n], out)
+
+
+def batched_receding_flights(
+    scenario: Scenario,
+    scp_config: ScpConfig,
+    nominal: Trajectory,
+    wind: jax.Array,
+    maps: SubstepMaps,
+    settings: RecedingSettings = RecedingSettings(),
+    *,
+    walls: tuple = (),
+    warc: bool = False,
+    terminal: str = "exact",
+    keep_plans: bool = False,
+) -> RecedingFlights:
+    """Closed-loop `RecedingScp` flights (plain, `walls`, `warc`) of n samples through their
+    winds (n, N, S, 3) from the scenario's initial state, as `jaxscp.closed_loop.fly` flies
+    one with the cvxpy engine."""
+    N, S = scenario.n_intervals, maps.n_substeps
+    wind = jnp.asarray(wind, dtype=float)
+    if wind.ndim != 4 or wind.shape[1:] != (N, S, 3):
+        raise ValueError(f"wind: expected shape (n, {N}, {S}, 3), got {wind.shape}")
+    plant = make_plant(scenario, scp_config, settings, walls, warc, terminal)
+    nom = jnp.concatenate([jnp.asarray(nominal.x, float), jnp.asarray(nominal.u, float)], axis=1)
+    x0 = jnp.asarray(scenario.x_init, dtype=float)
+    return fly_batch(plant, nom, x0, wind, maps, settings, keep_plans)

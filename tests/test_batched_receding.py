@@ -1,0 +1,178 @@
+"""The batched receding-horizon SCP (`jaxscp.batched.receding`) against the cvxpy engine
+(`RecedingScp` flown by `closed_loop.fly`), the reference: node by node the plans agree where
+both converge, and the flights' collision verdicts and min clearances agree. Also the block
+tridiagonal factorisation against a dense solve. A 6-interval version of the paper scenario
+keeps the cvxpy flights fast; the 100-flight version is marked slow."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxscp.batched import receding as br
+from jaxscp.closed_loop import fly
+from jaxscp.metrics import flight_metrics
+from jaxscp.montecarlo.tracking import expand_wind
+from jaxscp.scp import HalfSpace, ScpEngine
+from jaxscp.simulate import substep_maps
+from jaxscp.strategies.replanning import RecedingScp
+from jaxscp.study import nominal_segment
+from jaxscp.wind import WindSpec, sample_wind
+
+S = 5
+WALL = HalfSpace(normal=(0.0, 1.0, 0.0), offset=2.0)
+VARIANTS = {
+    "receding_scp": dict(),
+    "receding_scp_halfspace": dict(walls=(WALL,)),
+    "receding_scp_warc": dict(warc=True),
+}
+
+
+@pytest.fixture(scope="module")
+def small(paper):
+    """The paper scenario on 6 intervals of 4/3 s (the same 8 s flight), and its nominal."""
+    scenario = dataclasses.replace(paper.scenario, n_intervals=6, dt=8.0 / 6)
+    result = ScpEngine(scenario, paper.scp).solve(nominal_segment(scenario))
+    assert result.converged, result.message
+    return scenario, paper.scp, result.trajectory
+
+
+class Recorder:
+    """`RecedingScp` that records the plan of every node (the memory it hands on)."""
+
+    def __init__(self, strategy):
+        self.strategy, self.name, self.plans = strategy, strategy.name, []
+
+    def initial_memory(self):
+        return self.strategy.initial_memory()
+
+    def command(self, k, x, memory):
+        cmd, memory = self.strategy.command(k, x, memory)
+        self.plans.append(np.column_stack([memory[0].x, memory[0].u]))
+        return cmd, memory
+
+
+def winds(scenario, wind_class, n, seed=0):
+    import jax
+
+    spec = WindSpec(
+        w_max=1.0, axes=(1,), n_intervals=scenario.n_intervals, n_substeps=S, dt=scenario.dt
+    )
+    key = jax.random.PRNGKey(seed)
+    return np.asarray(expand_wind(sample_wind(key, jnp.arange(n), wind_class, spec), S))
+
+
+def test_block_tridiagonal_factorisation_solves_the_dense_system(rng):
+    """An SPD block-tridiagonal matrix (5 stages of 9 x 9), solved against numpy's dense solve."""
+    K = 5
+    G = rng.normal(size=(K * 9 + 20, K * 9))
+    for r in range(G.shape[0]):  # rows coupling at most two neighbouring stages
+        i = rng.integers(0, K - 1)
+        mask = np.zeros(K * 9)
+        mask[9 * i : 9 * (i + 2)] = 1.0
+        G[r] *= mask
+    M = G.T @ G + np.eye(K * 9)
+    D = np.stack([M[9 * i : 9 * i + 9, 9 * i : 9 * i + 9] for i in range(K)])
+    E = np.stack(
+        [M[9 * i : 9 * i + 9, 9 * i + 9 : 9 * i + 18] for i in range(K - 1)] + [np.zeros((9, 9))]
+    )
+    b = rng.normal(size=(K, 9))
+    L, Wt = br.block_factor(jnp.asarray(D), jnp.asarray(E))
+    x = np.asarray(br.block_solve(L, Wt, jnp.asarray(b)))
+    np.testing.assert_allclose(x.ravel(), np.linalg.solve(M, b.ravel()), rtol=1e-10, atol=1e-12)
+
+
+def agreement(small, variant, wind):
+    """Per flight: the cvxpy and batched node plans, statuses, collided flags, min clearances."""
+    scenario, scp, nominal = small
+    maps = substep_maps(scenario, S)
+    kw = VARIANTS[variant]
+    batched = br.batched_receding_flights(
+        scenario, scp, nominal, wind, maps, br.RecedingSettings(chunk=8), keep_plans=True, **kw
+    )
+    out = []
+    for i, w in enumerate(wind):
+        engine = ScpEngine(scenario, scp)
+        rec = Recorder(RecedingScp(engine=engine, nominal=nominal, name=variant, **kw))
+        flight = fly(rec, scenario, w, maps)
+        ref = flight.metrics(scenario)
+        mine = flight_metrics(
+            np.asarray(batched.x[i]),
+            np.asarray(batched.u_start[i]),
+            np.asarray(batched.u_end[i]),
+            np.asarray(batched.path[i, :, :3]),
+            scenario.centers,
+            scenario.radii,
+            np.asarray(scenario.x_final, float),
+            scenario.dt,
+        )
+        cvx_status = [s.split(" ")[0] for s in flight.statuses]
+        out.append(
+            dict(
+                cvx_plans=rec.plans,
+                plans=np.asarray(batched.plans[i]),
+                cvx_status=["ok" if s == "ok" else s for s in cvx_status],
+                status=[br.STATUSES[s] for s in np.asarray(batched.status[i])],
+                cvx_collided=bool(ref.collided),
+                collided=bool(mine.collided),
+                cvx_clearance=float(ref.min_clearance_path),
+                clearance=float(mine.min_clearance_path),
+            )
+        )
+    return out
+
+
+def check(results, min_agree):
+    agree = 0
+    for r in results:
+        same = r["cvx_status"] == r["status"]
+        for k, (p_cvx, s_cvx, s_b) in enumerate(zip(r["cvx_plans"], r["cvx_status"], r["status"])):
+            if not same:
+                break
+            if s_cvx == s_b == "ok":
+                np.testing.assert_allclose(r["plans"][k][: len(p_cvx)], p_cvx, atol=1e-5)
+        if (
+            same
+            and r["cvx_collided"] == r["collided"]
+            and abs(r["cvx_clearance"] - r["clearance"]) <= 1e-4
+        ):
+            agree += 1
+    assert agree >= min_agree, [
+        (r["cvx_status"], r["status"], r["cvx_clearance"], r["clearance"]) for r in results
+    ]
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_batched_receding_agrees_with_cvxpy(small, variant):
+    """Two flights in each of two wind classes: every one agrees."""
+    scenario = small[0]
+    wind = np.concatenate([winds(scenario, c, 2) for c in ("constant", "piecewise_interval")])
+    check(agreement(small, variant, wind), len(wind))
+
+
+def test_calm_air_batched_receding_finishes_at_the_goal(small):
+    """Every node converged, the goal met, for every variant."""
+    scenario, scp, nominal = small
+    maps = substep_maps(scenario, S)
+    wind = np.zeros((4, scenario.n_intervals, S, 3))  # the agreement test's shapes: no compile
+    settings = br.RecedingSettings(chunk=8)
+    for kw in VARIANTS.values():
+        f = br.batched_receding_flights(
+            scenario, scp, nominal, wind, maps, settings, keep_plans=True, **kw
+        )
+        assert np.all(np.asarray(f.status) == br.OK)
+        np.testing.assert_allclose(
+            np.asarray(f.x[:, -1]), np.broadcast_to(scenario.x_final, (4, 6)), atol=1e-6
+        )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_batched_receding_agrees_with_cvxpy_on_100_flights(small, variant):
+    """50 flights in each of two wind classes: at least 98 of 100 agree."""
+    scenario = small[0]
+    wind = np.concatenate([winds(scenario, c, 50, 1) for c in ("constant", "piecewise_interval")])
+    check(agreement(small, variant, wind), 98)
