@@ -30,6 +30,7 @@ _EXPORTS = {
     "Affine": "jaxscp.control",
     "evaluate": "jaxscp.evaluation",
     "Evaluation": "jaxscp.evaluation",
+    "load_funnel": "jaxscp.montecarlo.rollout",
     "load_study": "jaxscp.study",
     "run_study": "jaxscp.study",
 }
@@ -48,6 +49,7 @@ if TYPE_CHECKING:
     from jaxscp.evaluation import Evaluation as Evaluation
     from jaxscp.evaluation import evaluate as evaluate
     from jaxscp.lqr import LqrConfig as LqrConfig
+    from jaxscp.montecarlo.rollout import load_funnel as load_funnel
     from jaxscp.planning import plan as plan
     from jaxscp.scp import ScpEngine as ScpEngine
     from jaxscp.scp import ScpError as ScpError

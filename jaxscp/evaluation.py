@@ -26,6 +26,7 @@ class Evaluation:
     samples: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]]  # class -> controller -> metric
     channel: str  # the scenario's wind channel
     w_max: float  # m/s (drift) or m/s^2 (force)
+    funnels: tuple[str, ...] = ()  # the controllers that are funnels (containment columns)
 
     def summary(self) -> pd.DataFrame:
         """One row per controller and wind class: collisions with Clopper-Pearson intervals,
@@ -33,7 +34,7 @@ class Evaluation:
         from jaxscp.montecarlo.stats import summary_row, summary_table
 
         rows = [
-            summary_row(name, wind_class, self.channel, self.w_max, m, funnel=False)
+            summary_row(name, wind_class, self.channel, self.w_max, m, name in self.funnels)
             for wind_class, per_controller in self.samples.items()
             for name, m in per_controller.items()
         ]
@@ -46,8 +47,13 @@ class Evaluation:
         return pd.DataFrame(dict(self.samples[wind_class][controller]))
 
 
+def _is_funnel(controller: Any) -> bool:
+    """A funnel (`jaxscp.funnel.Funnel`, or `load_funnel`'s form of a funnel.npz)."""
+    return all(hasattr(controller, a) for a in ("x_nom", "u_nom", "Q", "c", "gains"))
+
+
 def evaluate(
-    controllers: Mapping[str, Controller],
+    controllers: Mapping[str, Any],
     scenario: Scenario,
     nominal: Trajectory,
     *,
@@ -60,7 +66,8 @@ def evaluate(
     chunk_size: int = 10_000,
     exactness: str = "verdicts",
 ) -> Evaluation:
-    """Fly every controller (name -> `Controller`) about `nominal` through n winds of each
+    """Fly every controller (name -> `Controller`, or a funnel: its feedback about its own
+    nominal, with containment ratios and escapes) about `nominal` through n winds of each
     class, ||w(t)|| <= wind.w_max along wind.axes, sample i of a class drawn from a key folded
     from (seed, the class's name, i): the same winds for every controller, and those of a
     Monte Carlo study with the same seed. Collision verdicts are exact in continuous time
@@ -77,9 +84,10 @@ def evaluate(
     if not controllers:
         raise ConfigError("controllers: give at least one (name -> Controller)")
     for name, controller in controllers.items():
-        if not isinstance(controller, Controller):
+        if not (isinstance(controller, Controller) or _is_funnel(controller)):
             raise ConfigError(
-                f"controllers[{name!r}]: must be a jaxscp.Controller, got {type(controller)}"
+                f"controllers[{name!r}]: must be a jaxscp.Controller or a funnel, "
+                f"got {type(controller)}"
             )
     unknown = [c for c in classes if c not in WIND_CLASSES]
     if unknown or not classes:
@@ -105,14 +113,15 @@ def evaluate(
     )
     plant = rollout.make_plant(scenario, n_substeps, axes)
     ref = rollout.reference(scenario, nominal.x, nominal.u, dtype)
-    flights = {
-        name: (
-            ref,
-            c.as_policy(dtype) if isinstance(c, Affine) else rollout.ControllerPolicy(c),
-            False,
-        )
-        for name, c in controllers.items()
-    }
+    flights = {}
+    for name, c in controllers.items():
+        if _is_funnel(c):
+            funnel_ref = rollout.reference(scenario, c.x_nom, c.u_nom, dtype, c)
+            flights[name] = (funnel_ref, Affine.funnel(c.gains).as_policy(dtype), True)
+        elif isinstance(c, Affine):
+            flights[name] = (ref, c.as_policy(dtype), False)
+        else:
+            flights[name] = (ref, rollout.ControllerPolicy(c), False)
     samples: dict[str, Any] = {}
     for wind_class in classes:
         key = named_key(seed, "wind", wind_class)
@@ -124,4 +133,7 @@ def evaluate(
         samples[wind_class] = rollout.evaluate(
             plant, flights, batch, n, chunk_size, label=wind_class, exactness=exactness
         )
-    return Evaluation(samples=samples, channel=scenario.wind_channel, w_max=wind.w_max)
+    funnels = tuple(name for name, c in controllers.items() if _is_funnel(c))
+    return Evaluation(
+        samples=samples, channel=scenario.wind_channel, w_max=wind.w_max, funnels=funnels
+    )

@@ -152,3 +152,34 @@ def test_figure_limits_follow_the_scenario(example):
     # the README's scene: start -6, goal 6, spheres reaching -3 and 3.7 in x, 1.8 in y
     assert scene_limits(mine, 0, pad=0.0) == (-6.0, 6.0)
     assert scene_limits(mine, 1, pad=0.0) == pytest.approx((-1.5, 1.8))
+
+
+def test_api_reproduces_the_montecarlo_study():
+    """js.evaluate with the study's settings gives results/montecarlo/summary.csv's LQR and
+    funnel rows (the same winds, the same kernels; the CSV holds 6 significant digits)."""
+    import pandas as pd
+
+    root = Path(__file__).parent.parent
+    study = js.load_study(root / "studies" / "montecarlo.toml")
+    nominal = js.plan(study.scenario, study.scp).raise_for_status().trajectory
+    funnel = js.load_funnel(root / "results" / "montecarlo" / "funnel.npz", study.scenario)
+    cls = "sinusoid"
+    out = js.evaluate(
+        {"lqr": js.Affine.lqr(study.scenario, study.lqr), "funnel": funnel},
+        study.scenario,
+        nominal,
+        wind=study.wind,
+        wind_classes=cls,
+        n=10_000,
+    )
+    got = out.summary().set_index("strategy")
+    table = pd.read_csv(root / "results" / "montecarlo" / "summary.csv")
+    want = table[table["wind_class"] == cls].set_index("strategy")
+    for name in ("lqr", "funnel"):
+        assert got.loc[name, "collisions"] == want.loc[name, "collisions"]
+        for column in ("fuel_mean", "fuel_p95", "min_clearance_min", "terminal_error_max"):
+            assert got.loc[name, column] == pytest.approx(want.loc[name, column], rel=1e-5)
+    assert got.loc["funnel", "escapes"] == want.loc["funnel", "escapes"]
+    assert got.loc["funnel", "ratio_max"] == pytest.approx(
+        want.loc["funnel", "ratio_max"], rel=1e-5
+    )
