@@ -6,8 +6,8 @@ import dataclasses
 import logging
 from typing import Any
 
-import cvxpy as cp
 import numpy as np
+from cvxpy.reductions.solvers.defines import INSTALLED_SOLVERS  # probed once, at import
 
 from jaxscp.config import ConfigError, Scenario
 from jaxscp.funnel.plots import funnel_figures
@@ -21,7 +21,7 @@ CONFIG = FunnelConfig
 
 def validate(cfg: FunnelConfig, scenario: Scenario) -> None:
     """Cross-checks before any work: solver installed, initial set clear of the obstacles."""
-    if cfg.solver not in cp.installed_solvers():
+    if cfg.solver not in INSTALLED_SOLVERS:
         raise ConfigError(f"funnel.solver: {cfg.solver} is not installed (or not licensed)")
     reach = np.sqrt(3.0) * cfg.init_pos_radius
     p0 = np.array(scenario.x_init[:3])

@@ -12,8 +12,10 @@ import dataclasses
 import logging
 import time
 import typing
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cvxpy as cp
 import numpy as np
@@ -22,6 +24,7 @@ import scipy.special
 
 from jaxscp.config import ConfigError, Scenario, axis_indices, check_wind_axes
 from jaxscp.dynamics import foh_map, intra_interval_maps, zoh_map
+from jaxscp.executor import cpu_count
 from jaxscp.funnel.certificate import Certificate, certify
 
 log = logging.getLogger("jaxscp")
@@ -260,27 +263,65 @@ class FunnelProblem:
 
     def solve(self, lam: float, w_max: float) -> SolveRecord:
         """Solve at (lambda, w_max); the variables hold the solution when the status is accepted."""
-        self.lam.value = lam
+        return self.solve_all([lam], w_max, workers=1)[0][0]
+
+    def solve_all(
+        self, lams: typing.Sequence[float], w_max: float, workers: int | None = None
+    ) -> list[tuple[SolveRecord, tuple[np.ndarray, np.ndarray, np.ndarray] | None]]:
+        """Solve at each lambda with w_max: per lambda its record and, when accepted, its
+        `solution()`. The solver runs on `workers` threads at once (default one per core; it
+        releases the GIL); each SDP is set up and read back here, in order, so every solve
+        is the one `solve` would make."""
         if not self.set_wind(w_max):
-            return SolveRecord(
-                lam=lam,
-                w_max=w_max,
-                status="infeasible (between-node wind reach)",
-                objective=np.inf,
-                solve_s=0.0,
-            )
-        t0 = time.perf_counter()
+            status = "infeasible (between-node wind reach)"
+            return [
+                (
+                    SolveRecord(lam=lam, w_max=w_max, status=status, objective=np.inf, solve_s=0.0),
+                    None,
+                )
+                for lam in map(float, lams)
+            ]
+        jobs = []  # (lam, problem data, solving chain, inverse data or a set-up error, set-up s)
+        for lam in map(float, lams):
+            t0 = time.perf_counter()
+            self.lam.value = lam
+            try:
+                jobs.append((lam, *self.problem.get_problem_data(self.cfg.solver, solver_opts={})))
+            except cp.error.SolverError as err:
+                jobs.append((lam, None, None, err))
+            jobs[-1] += (time.perf_counter() - t0,)
+
+        def run(job: tuple) -> tuple[Any, float]:
+            _, data, chain, _, _ = job
+            if chain is None:
+                return None, 0.0
+            t0 = time.perf_counter()
+            solution = chain.solve_via_data(self.problem, data, False, False, {})  # no warm start
+            return solution, time.perf_counter() - t0
+
+        pool = ThreadPoolExecutor(max(1, min(workers or cpu_count(), len(jobs))))
         try:
-            self.problem.solve(solver=self.cfg.solver)
-            status = self.problem.status
-        except cp.error.SolverError as err:
-            status = f"solver_error ({err})".splitlines()[0]
-        seconds = time.perf_counter() - t0
-        value = self.problem.value if status in ACCEPTED else np.inf
-        log.info("funnel SDP: lam=%.4f w=%.4g %s in %.2f s", lam, w_max, status, seconds)
-        return SolveRecord(
-            lam=lam, w_max=w_max, status=status, objective=float(value), solve_s=seconds
-        )
+            raw = list(pool.map(run, jobs))
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+        out = []
+        for (lam, _, chain, inverse, setup_s), (solution, solve_s) in zip(jobs, raw):
+            t0 = time.perf_counter()
+            try:
+                if chain is None:
+                    raise inverse
+                self.problem.unpack_results(solution, chain, inverse)
+                status = self.problem.status
+            except cp.error.SolverError as err:
+                status = f"solver_error ({err})".splitlines()[0]
+            value = self.problem.value if status in ACCEPTED else np.inf
+            seconds = setup_s + solve_s + time.perf_counter() - t0
+            log.info("funnel SDP: lam=%.4f w=%.4g %s in %.2f s", lam, w_max, status, seconds)
+            record = SolveRecord(
+                lam=lam, w_max=w_max, status=status, objective=float(value), solve_s=seconds
+            )
+            out.append((record, self.solution() if status in ACCEPTED else None))
+        return out
 
     def solution(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(Q (K,6,6), c (K,), gains (N,3,6)) of the last accepted solve."""
@@ -444,11 +485,10 @@ class SynthesisOutcome:
 def line_search(problem: FunnelProblem, w_max: float, lambdas: np.ndarray) -> SynthesisOutcome:
     """Solve for every lambda; certify the candidates best objective first."""
     records, sols = [], []
-    for lam in lambdas:
-        rec = problem.solve(float(lam), w_max)
+    for rec, solution in problem.solve_all(lambdas, w_max):
         records.append(rec)
-        if rec.status in ACCEPTED:
-            sols.append((rec.objective, float(lam), problem.solution()))
+        if solution is not None:
+            sols.append((rec.objective, rec.lam, solution))
     if not sols:
         statuses = ", ".join(sorted({r.status for r in records}))
         return SynthesisOutcome(
