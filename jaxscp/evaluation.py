@@ -4,7 +4,7 @@ per-sample results and summary statistics."""
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -15,7 +15,9 @@ from jaxscp.control import Affine, Controller
 if TYPE_CHECKING:
     import pandas as pd
 
+    from jaxscp.executor import Executor
     from jaxscp.trajectory import Trajectory
+    from jaxscp.wind import WindSpec
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -47,6 +49,91 @@ class Evaluation:
         return pd.DataFrame(dict(self.samples[wind_class][controller]))
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class _Setup:
+    """What a process needs to fly chunks of an evaluation (picklable)."""
+
+    scenario: Scenario
+    x_nom: np.ndarray  # (N + 1, 6)
+    u_nom: np.ndarray  # (N + 1, 3), N
+    controllers: dict[str, Any]
+    spec: WindSpec
+    seed: int
+    x64: bool  # JAX's x64 mode in the process that asked
+
+    def flights(self) -> tuple[Any, dict[str, tuple]]:
+        """The plant and the flights (reference, policy, with_ratio) of `rollout.evaluate`."""
+        import jax.numpy as jnp
+
+        from jaxscp.montecarlo import rollout
+
+        dtype = jnp.float64 if self.x64 else jnp.float32
+        plant = rollout.make_plant(self.scenario, self.spec.n_substeps, self.spec.axes)
+        ref = rollout.reference(self.scenario, self.x_nom, self.u_nom, dtype)
+        flights = {}
+        for name, c in self.controllers.items():
+            if _is_funnel(c):
+                funnel_ref = rollout.reference(self.scenario, c.x_nom, c.u_nom, dtype, c)
+                flights[name] = (funnel_ref, Affine.funnel(c.gains).as_policy(dtype), True)
+            elif isinstance(c, Affine):
+                flights[name] = (ref, c.as_policy(dtype), False)
+            else:
+                flights[name] = (ref, rollout.ControllerPolicy(c), False)
+        return plant, flights
+
+    def batch(self, wind_class: str) -> Callable:
+        """`batch(indices)` -> (winds, eta0 = 0): sample i from fold_in(class key, i)."""
+        import jax.numpy as jnp
+
+        from jaxscp.montecarlo.section import named_key
+        from jaxscp.wind import sample_wind
+
+        dtype = jnp.float64 if self.x64 else jnp.float32
+        key = named_key(self.seed, "wind", wind_class)
+
+        def batch(idx):
+            winds = sample_wind(key, jnp.asarray(idx), wind_class, self.spec, dtype)
+            return winds, jnp.zeros((len(idx), 6), dtype)
+
+        return batch
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class _Piece:
+    """One chunk of an evaluation: samples start..stop - 1 of a class, flown padded to `size`
+    (the in-process chunk's shape)."""
+
+    setup: _Setup
+    wind_class: str
+    start: int
+    stop: int
+    size: int
+    exactness: str
+
+
+def _fly_piece(piece: _Piece) -> Any:
+    """`rollout.fly_samples` of one chunk, in whatever process runs it."""
+    import jax
+
+    from jaxscp.montecarlo import rollout
+
+    if piece.setup.x64:
+        jax.config.update("jax_enable_x64", True)
+    plant, flights = piece.setup.flights()
+    batch = piece.setup.batch(piece.wind_class)
+    return rollout.fly_samples(
+        plant,
+        flights,
+        batch,
+        piece.start,
+        piece.stop,
+        piece.size,
+        piece.exactness,
+        label=piece.wind_class,
+        pad_to=piece.size,
+    )
+
+
 def _is_funnel(controller: Any) -> bool:
     """A funnel (`jaxscp.funnel.Funnel`, or `load_funnel`'s form of a funnel.npz)."""
     return all(hasattr(controller, a) for a in ("x_nom", "u_nom", "Q", "c", "gains"))
@@ -65,6 +152,7 @@ def evaluate(
     extreme_fraction: float = 0.5,
     chunk_size: int = 10_000,
     exactness: str = "verdicts",
+    executor: Executor | None = None,
 ) -> Evaluation:
     """Fly every controller (name -> `Controller`, or a funnel: its feedback about its own
     nominal, with containment ratios and escapes) about `nominal` through n winds of each
@@ -72,13 +160,17 @@ def evaluate(
     from (seed, the class's name, i): the same winds for every controller, and those of a
     Monte Carlo study with the same seed. Collision verdicts are exact in continuous time
     (`exactness`: see `rollout.evaluate`). Arrays are float64 when JAX's x64 mode is on,
-    float32 otherwise."""
+    float32 otherwise.
+
+    `executor` (`jaxscp.executor`: a local process pool or a dask.distributed cluster) flies
+    the chunks of `chunk_size` samples where it runs them, and this process joins them and
+    makes the flagged verdicts exact: the results equal the in-process ones. Its workers must
+    be able to unpickle the controllers (a process pool imports their module; dask pickles
+    them by value)."""
     import jax
-    import jax.numpy as jnp
 
     from jaxscp.montecarlo import rollout
-    from jaxscp.montecarlo.section import named_key
-    from jaxscp.wind import WIND_CLASSES, WindSpec, sample_wind
+    from jaxscp.wind import WIND_CLASSES, WindSpec
 
     classes = (wind_classes,) if isinstance(wind_classes, str) else tuple(wind_classes)
     if not controllers:
@@ -101,38 +193,49 @@ def evaluate(
             f"nominal: needs {scenario.n_intervals + 1} nodes of 6 states, "
             f"got {np.shape(nominal.x)}"
         )
-    dtype = jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
-    axes = axis_indices(wind.axes)
-    spec = WindSpec(
-        w_max=wind.w_max,
-        axes=axes,
-        n_intervals=scenario.n_intervals,
-        n_substeps=n_substeps,
-        dt=scenario.dt,
-        extreme_fraction=extreme_fraction,
+    setup = _Setup(
+        scenario=scenario,
+        x_nom=np.asarray(nominal.x, dtype=float),
+        u_nom=np.asarray(nominal.u, dtype=float),
+        controllers=dict(controllers),
+        spec=WindSpec(
+            w_max=wind.w_max,
+            axes=axis_indices(wind.axes),
+            n_intervals=scenario.n_intervals,
+            n_substeps=n_substeps,
+            dt=scenario.dt,
+            extreme_fraction=extreme_fraction,
+        ),
+        seed=seed,
+        x64=bool(jax.config.read("jax_enable_x64")),
     )
-    plant = rollout.make_plant(scenario, n_substeps, axes)
-    ref = rollout.reference(scenario, nominal.x, nominal.u, dtype)
-    flights = {}
-    for name, c in controllers.items():
-        if _is_funnel(c):
-            funnel_ref = rollout.reference(scenario, c.x_nom, c.u_nom, dtype, c)
-            flights[name] = (funnel_ref, Affine.funnel(c.gains).as_policy(dtype), True)
-        elif isinstance(c, Affine):
-            flights[name] = (ref, c.as_policy(dtype), False)
-        else:
-            flights[name] = (ref, rollout.ControllerPolicy(c), False)
+    plant, flights = setup.flights()
     samples: dict[str, Any] = {}
     for wind_class in classes:
-        key = named_key(seed, "wind", wind_class)
-
-        def batch(idx, key=key, wind_class=wind_class):
-            winds = sample_wind(key, jnp.asarray(idx), wind_class, spec, dtype)
-            return winds, jnp.zeros((len(idx), 6), dtype)
-
-        samples[wind_class] = rollout.evaluate(
-            plant, flights, batch, n, chunk_size, label=wind_class, exactness=exactness
-        )
+        if executor is None:
+            samples[wind_class] = rollout.evaluate(
+                plant,
+                flights,
+                setup.batch(wind_class),
+                n,
+                chunk_size,
+                label=wind_class,
+                exactness=exactness,
+            )
+            continue
+        pieces = [
+            _Piece(
+                setup=setup,
+                wind_class=wind_class,
+                start=int(idx[0]),
+                stop=min(int(idx[-1]) + 1, n),
+                size=len(idx),
+                exactness=exactness,
+            )
+            for idx in rollout.chunks(n, chunk_size)
+        ]
+        flown = executor.map(_fly_piece, pieces)
+        samples[wind_class] = rollout.refine(plant, flights, flown, exactness, wind_class)
     funnels = tuple(name for name, c in controllers.items() if _is_funnel(c))
     return Evaluation(
         samples=samples, channel=scenario.wind_channel, w_max=wind.w_max, funnels=funnels

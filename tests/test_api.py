@@ -183,3 +183,54 @@ def test_api_reproduces_the_montecarlo_study():
     assert got.loc["funnel", "ratio_max"] == pytest.approx(
         want.loc["funnel", "ratio_max"], rel=1e-5
     )
+
+
+def _pool_and_in_process(example, executor):
+    """Two evaluations of the README's scenario, in process and through `executor`."""
+    scenario, nominal = example["scenario"], example["nominal"]
+    controllers = {"generic": GenericAffine(K=js.Affine.lqr(scenario).K)}
+    kw = dict(wind=js.WindConfig(w_max=1.0, axes="y"), wind_classes="sinusoid", n=250)
+    here = js.evaluate(controllers, scenario, nominal, chunk_size=100, **kw)
+    there = js.evaluate(controllers, scenario, nominal, chunk_size=100, executor=executor, **kw)
+    return here, there
+
+
+def _assert_same(here, there):
+    for wind_class, per_controller in here.samples.items():
+        for name, metrics in per_controller.items():
+            for key, values in metrics.items():
+                np.testing.assert_array_equal(values, there.samples[wind_class][name][key])
+    assert here.summary().equals(there.summary())
+
+
+class PicklingExecutor:
+    """Runs the tasks here, each task and result through pickle as to another process."""
+
+    def map(self, fn, tasks, on_result=None):
+        import pickle
+
+        return [pickle.loads(pickle.dumps(fn(pickle.loads(pickle.dumps(t))))) for t in tasks]
+
+
+def test_chunks_flown_elsewhere_give_the_same_evaluation(example):
+    _assert_same(*_pool_and_in_process(example, PicklingExecutor()))
+
+
+@pytest.mark.slow
+def test_a_process_pool_flies_the_same_evaluation(example):
+    from jaxscp.executor import LocalExecutor
+
+    with LocalExecutor(2) as pool:  # chunks of 100 (the last padded) in two other processes
+        _assert_same(*_pool_and_in_process(example, pool))
+
+
+@pytest.mark.slow
+def test_a_dask_cluster_flies_the_same_evaluation(example):
+    distributed = pytest.importorskip("distributed")
+    from jaxscp.executor import DaskExecutor
+
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        with DaskExecutor(cluster.scheduler_address) as dask:
+            _assert_same(*_pool_and_in_process(example, dask))

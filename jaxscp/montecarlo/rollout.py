@@ -881,11 +881,45 @@ def evaluate(
         their dip bound (a few mm) above the continuous one;
     "all": min_clearance_path exact for every flight (a slower kernel);
     "sampled": clearance at the sub-step ends only (`fly`).
-    `report`, when given, receives per strategy the number of flights re-examined exactly."""
+    `report`, when given, receives per strategy the number of flights re-examined exactly.
+    The same as `fly_samples` over consecutive pieces of range(n) (anywhere), then `refine`."""
     from tqdm import tqdm
 
+    with tqdm(total=n, disable=not progress, desc=label, unit="sample", leave=False) as bar:
+        flown = fly_samples(plant, flights, batch, 0, n, chunk_size, exactness, bar, label)
+        if exactness != "sampled":
+            bar.set_description_str(f"{label} (exact clearance)".strip())
+        return refine(plant, flights, [flown], exactness, label, report)
+
+
+@dataclasses.dataclass(frozen=True)
+class Flown:
+    """`fly_samples`' result for the samples start..stop - 1: per strategy the per-sample
+    metrics, and the flights flagged for an exact look (sample numbers, winds, initial
+    deviations, certified lower bounds, sampled minima)."""
+
+    metrics: dict[str, dict[str, np.ndarray]]
+    pending: dict[str, list[tuple]]
+
+
+def fly_samples(
+    plant: Plant,
+    flights: Mapping[str, tuple[Reference, Policy, bool]],
+    batch: Callable[[np.ndarray], tuple[jax.Array, jax.Array]],
+    start: int,
+    stop: int,
+    chunk_size: int,
+    exactness: str = "verdicts",
+    bar: Any = None,
+    label: str = "",
+    pad_to: int | None = None,
+) -> Flown:
+    """The first phase of `evaluate` for samples start..stop - 1, in chunks of `chunk_size`
+    per device (the last padded, so one shape compiles), or as one chunk padded to `pad_to`
+    samples; `bar`, a tqdm bar to advance."""
     if exactness not in EXACTNESS:
         raise ValueError(f"exactness must be one of {EXACTNESS}, got {exactness!r}")
+    n = stop - start
     parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in flights}
     pending: dict[str, list[tuple]] = {name: [] for name in flights}  # flagged flights
     running_min = {name: np.inf for name in flights}
@@ -895,13 +929,21 @@ def evaluate(
         mesh = jax.sharding.Mesh(np.array(devices), ("samples",))
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("samples"))
 
+    def describe(text: str) -> None:
+        if bar is not None:
+            bar.set_description_str(text.strip())
+
     def dispatched() -> Iterator[tuple]:
         """Each chunk with its kernels dispatched (they run while the host reads the last)."""
-        for idx in chunks(n, chunk_size * len(devices), len(devices)):
-            wind, eta0 = batch(idx)
+        if pad_to is None:
+            pieces: Any = chunks(n, chunk_size * len(devices), len(devices))
+        else:
+            pieces = [np.arange(pad_to)]
+        for idx in pieces:
+            wind, eta0 = batch(start + idx)
             key = _kernel_key(plant, flights, wind, eta0, exactness)
             if key not in _COMPILED:  # XLA compiles the kernels on the first chunk
-                bar.set_description_str(f"{label} (compiling)".strip())
+                describe(f"{label} (compiling)")
             if sharding is not None:
                 wind, eta0 = jax.device_put((wind, eta0), sharding)
             if exactness == "sampled":
@@ -914,53 +956,77 @@ def evaluate(
             }
             yield idx, key, wind, eta0, out
 
-    with tqdm(total=n, disable=not progress, desc=label, unit="sample", leave=False) as bar:
-        stream = dispatched()
-        item = next(stream, None)
-        while item is not None:
-            idx, key, wind, eta0, out = item
-            item = next(stream, None)  # the next chunk's kernels run meanwhile
-            valid = np.asarray(idx) < n
-            for name, flown in out.items():
-                if exactness == "sampled":
-                    parts[name].append(flown.to_numpy())
-                    continue
-                metrics, lower = flown
-                m, lower = metrics.to_numpy(), np.asarray(lower)
-                clear = m["min_clearance_path"]
-                if exactness == "all":  # those the kernel does not certify
-                    flagged = valid & (clear - lower > exact_clearance.exact_tol(clear.dtype))
-                else:  # a verdict that may change, or a candidate for the smallest minimum
-                    running_min[name] = min(running_min[name], float(np.min(clear[valid])))
-                    flagged = valid & (((lower < 0) & (clear >= 0)) | (lower < running_min[name]))
-                rows = np.nonzero(flagged)[0]
-                if len(rows):
-                    w, e = _take(wind, eta0, rows)
-                    pending[name].append((np.asarray(idx)[rows], w, e, lower[rows], clear[rows]))
-                parts[name].append(m)
-            if key not in _COMPILED:
-                _COMPILED.add(key)
-                bar.set_description_str(label)
+    stream = dispatched()
+    item = next(stream, None)
+    while item is not None:
+        idx, key, wind, eta0, out = item
+        item = next(stream, None)  # the next chunk's kernels run meanwhile
+        valid = np.asarray(idx) < n
+        for name, flown in out.items():
+            if exactness == "sampled":
+                parts[name].append(flown.to_numpy())
+                continue
+            metrics, lower = flown
+            m, lower = metrics.to_numpy(), np.asarray(lower)
+            clear = m["min_clearance_path"]
+            if exactness == "all":  # those the kernel does not certify
+                flagged = valid & (clear - lower > exact_clearance.exact_tol(clear.dtype))
+            else:  # a verdict that may change, or a candidate for the smallest minimum
+                running_min[name] = min(running_min[name], float(np.min(clear[valid])))
+                flagged = valid & (((lower < 0) & (clear >= 0)) | (lower < running_min[name]))
+            rows = np.nonzero(flagged)[0]
+            if len(rows):
+                w, e = _take(wind, eta0, rows)
+                pending[name].append(
+                    (start + np.asarray(idx)[rows], w, e, lower[rows], clear[rows])
+                )
+            parts[name].append(m)
+        if key not in _COMPILED:
+            _COMPILED.add(key)
+            describe(label)
+        if bar is not None:
             bar.update(min(len(idx), n - int(idx[0])))
-        results = {
-            name: {k: np.concatenate([p[k] for p in ps])[:n] for k in ps[0]}
-            for name, ps in parts.items()
+    metrics = {
+        name: {k: np.concatenate([p[k] for p in ps])[:n] for k in ps[0]}
+        for name, ps in parts.items()
+    }
+    return Flown(metrics=metrics, pending=pending)
+
+
+def refine(
+    plant: Plant,
+    flights: Mapping[str, tuple[Reference, Policy, bool]],
+    pieces: list[Flown],
+    exactness: str = "verdicts",
+    label: str = "",
+    report: dict[str, int] | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
+    """The second phase of `evaluate`: `fly_samples`' pieces, which cover range(n) in order,
+    joined, and the flagged flights' path clearance and verdicts made exact."""
+    results = {
+        name: {
+            k: np.concatenate([p.metrics[name][k] for p in pieces]) for k in pieces[0].metrics[name]
         }
-        if exactness != "sampled":
-            bar.set_description_str(f"{label} (exact clearance)".strip())
-            counts = {
-                name: _refine(results[name], pending[name], exactness, plant, *flight)
-                for name, flight in flights.items()
-            }
-            if report is not None:
-                report.update(counts)
-            log.info(
-                "rollout %s: exact path clearance (%s): flights re-examined %s, of %d",
-                label,
-                exactness,
-                ", ".join(f"{name} {count}" for name, count in counts.items()),
-                n,
-            )
+        for name in flights
+    }
+    if exactness == "sampled":
+        return results
+    counts = {
+        name: _refine(
+            results[name], [t for p in pieces for t in p.pending[name]], exactness, plant, *flight
+        )
+        for name, flight in flights.items()
+    }
+    if report is not None:
+        report.update(counts)
+    n = len(next(iter(results.values()))["fuel"])
+    log.info(
+        "rollout %s: exact path clearance (%s): flights re-examined %s, of %d",
+        label,
+        exactness,
+        ", ".join(f"{name} {count}" for name, count in counts.items()),
+        n,
+    )
     return results
 
 
