@@ -1,7 +1,21 @@
 import os
+from pathlib import Path
 
 for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")  # as the CLI: results independent of the core count
+
+# Compiled XLA programs are kept between test runs, as the CLI keeps them between studies:
+# most of a default run is XLA compiling the same programs again. The folder is the rootdir's
+# .pytest_cache/jaxscp-xla (JAXSCP_TEST_XLA_CACHE names another, "off" disables it); set
+# before JAX is imported, so the processes the tests start (the CLI, pool workers) share it,
+# with a size bound, which makes JAX lock the folder while it reads or writes an entry.
+_XLA_CACHE = os.environ.get("JAXSCP_TEST_XLA_CACHE") or str(
+    Path(__file__).resolve().parent.parent / ".pytest_cache" / "jaxscp-xla"
+)
+if _XLA_CACHE != "off" and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
+    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))  # bytes
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
