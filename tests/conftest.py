@@ -1,3 +1,4 @@
+import importlib.util
 import os
 from pathlib import Path
 
@@ -12,7 +13,11 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 _XLA_CACHE = os.environ.get("JAXSCP_TEST_XLA_CACHE") or str(
     Path(__file__).resolve().parent.parent / ".pytest_cache" / "jaxscp-xla"
 )
-if _XLA_CACHE != "off" and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+if (
+    _XLA_CACHE != "off"
+    and "JAX_COMPILATION_CACHE_DIR" not in os.environ
+    and importlib.util.find_spec("filelock")  # the lock; without it, no cache
+):
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
     os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))  # bytes
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
