@@ -144,11 +144,18 @@ class Scenario:
     thrust_min: float | None = None  # N, lower bound on the magnitude proxy sigma
     thrust_max: float | None = None  # N, upper bound on ||u||
     tilt_max_deg: float | None = None  # deg, thrust cone about +z
-    wind_channel: typing.Literal["drift", "force"] = "drift"
+    wind_channel: typing.Literal["drift", "force", "drag"] = "drift"
+    drag: float = 0.0  # kg/s, linear drag c in v' = u/m + g - (c/m)(v - w) ("drag" channel)
 
     def __post_init__(self) -> None:
         if not self.mass > 0:
             raise ConfigError(f"mass: must be > 0, got {self.mass}")
+        if not self.drag >= 0:
+            raise ConfigError(f"drag: must be >= 0 (kg/s), got {self.drag}")
+        if self.drag > 0 and self.wind_channel != "drag":
+            raise ConfigError(
+                f"drag: {self.drag} kg/s needs wind_channel = 'drag' (got {self.wind_channel!r})"
+            )
         if self.n_intervals < 1:
             raise ConfigError(f"n_intervals: must be >= 1, got {self.n_intervals}")
         if not self.dt > 0:

@@ -1,4 +1,5 @@
-"""Exact discretisation of the point mass p' = v (+ w), v' = u/m + g (+ w).
+"""Exact discretisation of the point mass p' = v (+ w), v' = u/m + g (+ w) or, with linear
+drag c, v' = u/m + g - (c/m)(v - w).
 
 Continuous model: x' = A_c x + B_c u + g_aff + E w with x = [p, v]. The maps are computed from
 the matrix exponential of an augmented system (Van Loan), so they are exact for first-order
@@ -20,25 +21,36 @@ NU = 3
 
 
 def continuous_matrices(scenario: Scenario) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(A_c (6,6), B_c (6,3), g_aff (6,)) of the continuous model."""
+    """(A_c (6,6), B_c (6,3), g_aff (6,)) of the continuous model; in the drag channel the
+    velocity decays at c/m."""
     A = np.zeros((NX, NX))
     A[:3, 3:] = np.eye(3)
+    if scenario.drag:
+        A[3:, 3:] = -scenario.drag / scenario.mass * np.eye(3)
     B = np.zeros((NX, NU))
     B[3:, :] = np.eye(3) / scenario.mass
     g = np.concatenate([np.zeros(3), np.asarray(scenario.gravity, dtype=float)])
     return A, B, g
 
 
-def wind_matrix(channel: str) -> np.ndarray:
-    """E (6,3): how wind w (m/s in `drift`, m/s^2 in `force`) enters x'."""
+def wind_matrix(channel: str, drag_rate: float = 0.0) -> np.ndarray:
+    """E (6,3): how wind w (m/s in `drift` and `drag`, m/s^2 in `force`) enters x';
+    `drag_rate` c/m (1/s) in the drag channel, v' = ... - (c/m)(v - w)."""
     E = np.zeros((NX, 3))
     if channel == "drift":
         E[:3, :] = np.eye(3)
     elif channel == "force":
         E[3:, :] = np.eye(3)
+    elif channel == "drag":
+        E[3:, :] = drag_rate * np.eye(3)
     else:
-        raise ValueError(f"wind channel must be 'drift' or 'force', got {channel!r}")
+        raise ValueError(f"wind channel must be 'drift', 'force' or 'drag', got {channel!r}")
     return E
+
+
+def scenario_wind_matrix(scenario: Scenario) -> np.ndarray:
+    """E (6,3) of the scenario's wind channel."""
+    return wind_matrix(scenario.wind_channel, scenario.drag / scenario.mass)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -84,7 +96,7 @@ def foh_map(scenario: Scenario, tau: float | None = None, ramp: float | None = N
         B_minus=(G0 - G1 / ramp) @ B_c,
         B_plus=(G1 / ramp) @ B_c,
         z=G0 @ g,
-        E=G0 @ wind_matrix(scenario.wind_channel),
+        E=G0 @ scenario_wind_matrix(scenario),
     )
 
 
@@ -93,14 +105,14 @@ def zoh_map(scenario: Scenario, tau: float | None = None) -> ZohMap:
     tau = scenario.dt if tau is None else float(tau)
     A_c, B_c, g = continuous_matrices(scenario)
     Phi, G0, _ = _van_loan(A_c, tau)
-    return ZohMap(A=Phi, B=G0 @ B_c, z=G0 @ g, E=G0 @ wind_matrix(scenario.wind_channel))
+    return ZohMap(A=Phi, B=G0 @ B_c, z=G0 @ g, E=G0 @ scenario_wind_matrix(scenario))
 
 
 def foh_map_numerical(scenario: Scenario, tau: float | None = None) -> FohMap:
     """The same FOH map from the variational equations integrated with DOP853 (thesis 2.5)."""
     tau = scenario.dt if tau is None else float(tau)
     A_c, B_c, g = continuous_matrices(scenario)
-    E_c = wind_matrix(scenario.wind_channel)
+    E_c = scenario_wind_matrix(scenario)
     n = NX
 
     def rhs(s: float, y: np.ndarray) -> np.ndarray:

@@ -140,6 +140,7 @@ TABLES: dict[str, tuple[str, Callable[[pd.DataFrame], str]]] = {
         lambda frame: strategies_table(frame, THESIS_FUEL_VIOLATION),
     ),
     "FORCE_TABLE": ("paper_force/strategies.csv", strategies_table),
+    "DRAG_TABLE": ("paper_drag/strategies.csv", strategies_table),
     "MC_TABLE": ("montecarlo/summary.csv", montecarlo_table),
     "BENCH_TABLE": ("bench/bench.csv", bench_table),
 }

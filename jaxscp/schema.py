@@ -22,8 +22,8 @@ SUPPLEMENT: dict[str, str] = {
     "Scenario.obstacles": "spheres to avoid, each a table {center, radius} "
     "(see [[scenario.obstacles]])",
     "Scenario.x_max": "(m, m/s), upper corner of the state box",
-    "Scenario.wind_channel": "how the wind enters: drift (p' = v + w, wind in m/s) or "
-    "force (v' = u/m + g + w, wind in m/s^2)",
+    "Scenario.wind_channel": "how the wind enters: drift (p' = v + w, wind in m/s), "
+    "force (v' = u/m + g + w, wind in m/s^2) or drag (v' = u/m + g - (c/m)(v - w), m/s)",
     "ScpConfig.solver": "conic solver of the convex subproblem",
     "ScpConfig.obstacle_linearization": "obstacle rows: signed-distance linearisation or the "
     "barrier linearisation",

@@ -101,17 +101,25 @@ def disturbance_channels(
 
     ZOH wind: one channel, the exact ZOH wind map times w_max W. Varying wind: drift has the
     same single channel (the drift displacement is int w ds, exactly the ball of radius tau
-    w_max); force has two, [tau^2/2 W; 0] and [0; tau W] times w_max."""
+    w_max); force has two, [tau^2/2 W; 0] and [0; tau W] times w_max; drag has two likewise,
+    [e_p W; 0] and [0; e_v W] times w_max with e_p, e_v its ZOH wind map's position and
+    velocity entries (the impulse responses of both are >= 0, so a wind of norm <= w_max
+    displaces each by at most the constant wind's amount)."""
     tau = scenario.dt if tau is None else tau
     W = wind_basis(cfg)
     if cfg.wind_class == "zoh" or scenario.wind_channel == "drift":
         return [w_max * zoh_map(scenario, tau).E @ W]
     Z = np.zeros_like(W)
+    if scenario.wind_channel == "drag":
+        E = zoh_map(scenario, tau).E
+        return [w_max * np.vstack([E[0, 0] * W, Z]), w_max * np.vstack([Z, E[3, 0] * W])]
     return [w_max * np.vstack([tau**2 / 2 * W, Z]), w_max * np.vstack([Z, tau * W])]
 
 
 def position_wind_radius(scenario: Scenario, w_max: float, tau: float) -> float:
     """Radius (m) of the wind's position displacement after tau (ball in the wind axes)."""
+    if scenario.wind_channel == "drag":  # its impulse response is >= 0: the constant wind's
+        return w_max * float(zoh_map(scenario, tau).E[0, 0])
     return w_max * (tau if scenario.wind_channel == "drift" else tau**2 / 2)
 
 

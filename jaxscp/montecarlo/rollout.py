@@ -65,6 +65,7 @@ class Plant:
     n_substeps: int
     dt: float  # s
     wind_axes: tuple[int, ...]  # the axes the wind blows along; its other components are ignored
+    vv: float = 1.0  # velocity kept per sub-step, exp(-c h / m) under linear drag c (else 1)
 
 
 # A pytree without leaves: every field is static, so jit specialises on the plant.
@@ -76,24 +77,25 @@ jax.tree_util.register_dataclass(
 def make_plant(
     scenario: Scenario, n_substeps: int, wind_axes: tuple[int, ...] = (0, 1, 2)
 ) -> Plant:
-    """The scalar sub-step map of `simulate.substep_maps`, checked to have the point-mass form;
-    the wind acts along `wind_axes` (a study's wind axes: the products with the always-zero
-    components of the others are left out)."""
+    """The scalar sub-step map of `simulate.substep_maps`, checked to have the point-mass form
+    (a double integrator per axis, its velocity decaying under drag); the wind acts along
+    `wind_axes` (a study's wind axes: the products with the always-zero components of the
+    others are left out)."""
     check_axes(wind_axes, "wind_axes")
     m = substep_maps(scenario, n_substeps)
     A, Bm, Bp, E, z = (np.asarray(a) for a in (m.A, m.B_minus, m.B_plus, m.E, m.z))
     I3, O3 = np.eye(3), np.zeros((3, 3))
-    pv = A[0, 3]
+    pv, vv = A[0, 3], A[3, 3]
     pm, vm, pp, vp, pw, vw = Bm[0, 0], Bm[3, 0], Bp[0, 0], Bp[3, 0], E[0, 0], E[3, 0]
     expected = (
-        (A, np.block([[I3, pv * I3], [O3, I3]])),
+        (A, np.block([[I3, pv * I3], [O3, vv * I3]])),
         (Bm, np.vstack([pm * I3, vm * I3])),
         (Bp, np.vstack([pp * I3, vp * I3])),
         (E, np.vstack([pw * I3, vw * I3])),
     )
     for got, want in expected:
         if not np.allclose(got, want, rtol=0, atol=1e-14):
-            raise ValueError("the sub-step map is not a per-axis double integrator")
+            raise ValueError("the sub-step map is not that of a point mass per axis")
 
     def vec(a):
         return tuple(float(x) for x in a)
@@ -114,6 +116,7 @@ def make_plant(
         n_substeps=n_substeps,
         dt=scenario.dt,
         wind_axes=tuple(sorted(set(wind_axes))),
+        vv=1.0 if scenario.drag == 0 else float(vv),
     )
 
 
@@ -278,6 +281,8 @@ def _coefficients(plant: Plant, pieces: int) -> dict[str, dict[str, np.ndarray]]
     S = plant.n_substeps
     if S % pieces:
         raise ValueError(f"wind pieces per interval ({pieces}) must divide n_substeps ({S})")
+    if plant.vv != 1.0:
+        return _damped_coefficients(plant, pieces)
     j = np.arange(1, S + 1)[:, None]
     i = np.arange(S)[None, :]
     mask = (i < j).astype(float)  # (S, S): sub-step i precedes the end of sub-step j
@@ -309,6 +314,38 @@ def _coefficients(plant: Plant, pieces: int) -> dict[str, dict[str, np.ndarray]]
         w=(mask * plant.vw) @ group,
     )
     return dict(p=p, v=v, v_end={k: a[-1:] for k, a in v.items()})
+
+
+def _damped_coefficients(plant: Plant, pieces: int) -> dict[str, dict[str, np.ndarray]]:
+    """`_coefficients` of a velocity that decays by `plant.vv` per sub-step (drag), by running
+    the sub-step recursion on the coefficients of every input."""
+    S = plant.n_substeps
+    per_piece = S // pieces
+    zp, zv = np.asarray(plant.zp), np.asarray(plant.zv)
+    zero = dict(x=0.0, v=0.0, us=0.0, du=0.0, z=np.zeros(3), w=np.zeros(pieces))
+    p, v = dict(zero, x=1.0), dict(zero, v=1.0)  # the coefficients of the sub-step's start
+    rows_p, rows_v = [], []
+    for i in range(S):
+        fa, fb = i / S, (i + 1) / S  # the ramp's fraction at the sub-step's ends
+        w_i = np.eye(pieces)[i // per_piece]
+        new_p = {k: p[k] + plant.pv * v[k] for k in p}
+        new_v = {k: plant.vv * v[k] for k in v}
+        for new, bm, bp, z, e in (
+            (new_p, plant.pm, plant.pp, zp, plant.pw),
+            (new_v, plant.vm, plant.vp, zv, plant.vw),
+        ):
+            new["us"] = new["us"] + bm + bp
+            new["du"] = new["du"] + bm * fa + bp * fb
+            new["z"] = new["z"] + z
+            new["w"] = new["w"] + e * w_i
+        p, v = new_p, new_v
+        rows_p.append(p)
+        rows_v.append(v)
+    p_rows, v_rows = (
+        {k: np.array([r[k] for r in rows], dtype=float) for k in rows[0]}
+        for rows in (rows_p, rows_v)
+    )
+    return dict(p=p_rows, v=v_rows, v_end={k: a[-1:] for k, a in v_rows.items()})
 
 
 def _closed_form(c, x0, v0, us, du, w, i, windy):
@@ -919,6 +956,11 @@ def fly_samples(
     samples; `bar`, a tqdm bar to advance."""
     if exactness not in EXACTNESS:
         raise ValueError(f"exactness must be one of {EXACTNESS}, got {exactness!r}")
+    if exactness != "sampled" and plant.vv != 1.0:
+        raise ConfigError(
+            f"exactness: {exactness!r} verdicts need the path's cubic form, which drag does not "
+            "have; use exactness = 'sampled' (clearance at the sub-step ends)"
+        )
     n = stop - start
     parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in flights}
     pending: dict[str, list[tuple]] = {name: [] for name in flights}  # flagged flights
