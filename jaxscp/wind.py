@@ -143,9 +143,11 @@ def sample_wind(
 # Each class is a transform of standard random variates: uniforms on [0, 1) and, for the
 # directions of a wind with several axes, standard normals. `class_variates` draws them from a
 # key exactly as `sample_wind` does (bang_bang's switch, an integer draw, as a uniform whose
-# floor gives it back), `wind_from_variates` maps them to the profile, and `wind_from_normals`
-# reads every variate from one standard normal vector z (a uniform is ndtr(z)), so the density
-# of a profile's variates is the standard normal density of z, whatever the class.
+# floor gives it back), `wind_from_variates` maps them to the profile; `wind_from_uniforms`
+# reads every variate from one vector uniform on the unit cube (a normal one is ndtri(u)), and
+# `wind_from_normals` from one standard normal vector (a uniform one is ndtr(z)), so the
+# density of a profile's variates is known (1 on the cube, or the standard normal's) whatever
+# the class, mixtures and on-the-bound amplitudes included.
 
 
 def variate_layout(wind_class: str, spec: WindSpec) -> tuple[tuple[str, tuple[int, ...], str], ...]:
@@ -304,6 +306,31 @@ def wind_from_variates(v: dict[str, jax.Array], wind_class: str, spec: WindSpec)
         raise ValueError(f"unknown wind class {wind_class!r} (known: {', '.join(WIND_CLASSES)})")
     norm = jnp.linalg.norm(w, axis=-1, keepdims=True)
     return w * jnp.minimum(1.0, spec.w_max / jnp.maximum(norm, 1e-300))
+
+
+def variates_from_uniforms(u: jax.Array, wind_class: str, spec: WindSpec) -> dict[str, jax.Array]:
+    """One sample's variates read from a vector u (n_variates,) uniform on [0, 1): a uniform
+    variate is u_i itself, a normal one ndtri(u_i)."""
+    out, start = {}, 0
+    for name, shape, kind in variate_layout(wind_class, spec):
+        size = math.prod(shape)
+        part = u[start : start + size].reshape(shape)
+        out[name] = part if kind == "uniform" else jax.scipy.special.ndtri(part)
+        start += size
+    return out
+
+
+@partial(jax.jit, static_argnames=("wind_class", "spec", "dtype"))
+def wind_from_uniforms(
+    u: jax.Array, wind_class: str, spec: WindSpec, dtype: jnp.dtype = jnp.float64
+) -> jax.Array:
+    """Profiles (n, N, P, 3) of vectors u (n, n_variates): u uniform on the unit cube gives the
+    class's profiles in distribution (the density of a profile's variates is 1 on the cube)."""
+
+    def one(ui):
+        return wind_from_variates(variates_from_uniforms(ui, wind_class, spec), wind_class, spec)
+
+    return jax.vmap(one)(u).astype(dtype)
 
 
 def variates_from_normals(z: jax.Array, wind_class: str, spec: WindSpec) -> dict[str, jax.Array]:
