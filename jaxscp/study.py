@@ -47,6 +47,7 @@ SECTIONS: dict[str, str] = {
     "strategies": "jaxscp.strategies.section",
     "funnel": "jaxscp.funnel.section",
     "montecarlo": "jaxscp.montecarlo.section",
+    "rare_events": "jaxscp.montecarlo.rare_events",
 }
 
 
