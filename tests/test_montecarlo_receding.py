@@ -172,7 +172,7 @@ def test_every_executor_gives_the_same_table(small, pool, dask_executor, tmp_pat
     files = {}
     for name, ex in (("in_process", None), ("pool", pool), ("dask", dask_executor)):
         entry, _, samples = run_section(small, tmp_path / name, cfg, ex)
-        assert entry["receding"]["executor"] == (
+        assert entry["receding"]["receding_scp"]["executor"] == (
             "in-process (1 worker)" if ex is None else ex.description
         )
         files[name] = [(tmp_path / name / f).read_bytes() for f in ("summary.csv", "samples.csv")]
@@ -206,7 +206,7 @@ def test_section_rows_and_solver_columns(small, tmp_path):
                 assert got[k].iloc[i] == pytest.approx(ref[k], rel=1e-8, abs=1e-8), k
             bad = [k for k, s in enumerate(f.statuses) if s != "ok"]
             assert int(got["flagged_nodes"].iloc[i]) == len(bad)
-    receding_entry = entry["receding"]
+    receding_entry = entry["receding"]["receding_scp"]
     assert receding_entry["samples_per_class"] == N_REC
     assert receding_entry["closed_loop_samples"] == 2 * N_REC
     assert sum(receding_entry["node_statuses"].values()) == 2 * N_REC * 6
@@ -215,6 +215,26 @@ def test_section_rows_and_solver_columns(small, tmp_path):
     }
     assert entry["rollouts"] == 0  # no linear strategy
     assert (tmp_path / "figures" / "flights_receding_scp.png").stat().st_size > 1000
+
+
+def test_batched_backend_flies_the_cvxpy_rows(small, tmp_path):
+    """receding_backend = "batched": the three receding strategies' samples agree with the
+    cvxpy backend's (the reference) on the same winds: collided flags equal, path clearance to
+    1e-4 m, fuel to 1e-4 N, the same node statuses; all in the solver columns."""
+    names = ["receding_scp", "receding_scp_halfspace", "receding_scp_warc"]
+    frames = {}
+    for backend in ("cvxpy", "batched"):
+        cfg = mc_config(strategies=names, receding_backend=backend, figure_samples=0)
+        entry, summary, samples = run_section(small, tmp_path / backend, cfg)
+        assert entry["receding"]["receding_scp_warc"]["backend"] == backend
+        assert tuple(summary.columns) == (*SUMMARY_COLUMNS, *tracking.FLAG_COLUMNS)
+        frames[backend] = samples
+    a, b = frames["cvxpy"], frames["batched"]
+    assert list(a["strategy"]) == list(b["strategy"]) and len(a) == 3 * 2 * N_REC
+    np.testing.assert_array_equal(a["collided"], b["collided"])
+    np.testing.assert_allclose(b["min_clearance_path"], a["min_clearance_path"], atol=1e-4)
+    np.testing.assert_allclose(b["fuel"], a["fuel"], atol=1e-4)
+    np.testing.assert_array_equal(a["flagged_nodes"], b["flagged_nodes"])
 
 
 @pytest.mark.parametrize(
@@ -227,6 +247,8 @@ def test_section_rows_and_solver_columns(small, tmp_path):
         (dict(scheduler="localhost:8786"), "montecarlo.scheduler: expected a scheduler address"),
         (dict(scheduler=8786), "montecarlo.scheduler: expected a string"),
         (dict(strategies=["receding_mpc"]), "unknown strategy 'receding_mpc'"),
+        (dict(receding_backend="gpu"), "montecarlo.receding_backend"),
+        (dict(receding_wall_normal=[0.0, 0.0, 0.0]), "montecarlo.receding_wall_normal"),
     ],
 )
 def test_bad_settings(change, message):

@@ -68,7 +68,7 @@ class RecedingSettings:
     alpha: float = 1.6  # over-relaxation
     iterations: int = 40  # ADMM iterations per subproblem (warm-started)
     polish_steps: int = 6  # Newton steps per polish chain (two chains)
-    retry_rounds: int = 4
+    retry_rounds: int = 10
     retry_iterations: int = 150
     sigma: float = 1.0e7  # augmented-Lagrangian penalty of the polish's equalities
     eps_abs: float = 1.0e-9
@@ -824,6 +824,24 @@ def fly_one(
     )
 
 
+def _fly_chunked(plant, nominal, x0, wind, maps, settings, keep_plans):
+    """`fly_one` vmapped over winds (n, N, S, 3) in chunks of `settings.chunk` samples in turn;
+    the batch is padded to whole chunks (repeating the last wind) and cut back."""
+    n = wind.shape[0]
+    size = min(settings.chunk, n)
+    pad = -n % size
+    w_all = jnp.concatenate([wind, jnp.broadcast_to(wind[-1:], (pad, *wind.shape[1:]))])
+
+    def one(w_c):
+        out = jax.vmap(fly_one, in_axes=(None, None, None, 0, None, None))(
+            plant, nominal, x0, w_c, maps, settings
+        )
+        return out if keep_plans else dataclasses.replace(out, plans=None)
+
+    out = jax.lax.map(one, w_all.reshape(-1, size, *wind.shape[1:]))
+    return jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:])[:n], out)
+
+
 @partial(jax.jit, static_argnames=("settings", "keep_plans"))
 def fly_batch(
     plant: Plant,
@@ -834,23 +852,29 @@ def fly_batch(
     settings: RecedingSettings,
     keep_plans: bool = False,
 ) -> RecedingFlights:
-    """`fly_one` vmapped over winds (n, N, S, 3), in chunks of `settings.chunk` samples, the
-    sample axis split across the visible devices."""
+    """The closed loop of every wind (n, N, S, 3), the sample axis split evenly across the
+    visible devices (one XLA host device per core on CPU: see the CLI), each flying its share
+    in chunks; padded to a multiple of the device count and cut back."""
+    devices = jax.devices()
+    if len(devices) == 1:
+        return _fly_chunked(plant, nominal, x0, wind, maps, settings, keep_plans)
     n = wind.shape[0]
-    size = min(settings.chunk, n)
-    pad = -n % size
+    pad = -n % len(devices)
     w_all = jnp.concatenate([wind, jnp.broadcast_to(wind[-1:], (pad, *wind.shape[1:]))])
+    mesh = jax.sharding.Mesh(np.array(devices), ("samples",))
+    spec, shared = jax.sharding.PartitionSpec("samples"), jax.sharding.PartitionSpec()
 
-    def one(w_c):
-        out = jax.vmap(fly_one, in_axes=(None, None, None, 0, None, None))(
-            plant, nominal, x0, w_c, maps, settings
-        )
-        if not keep_plans:
-            out = dataclasses.replace(out, plans=None)
-        return out
+    def local(plant, nominal, x0, w, maps):
+        return _fly_chunked(plant, nominal, x0, w, maps, settings, keep_plans)
 
-    out = jax.lax.map(one, w_all.reshape(-1, size, *wind.shape[1:]))
-    return jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:])[:n], out)
+    out = jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(shared, shared, shared, spec, shared),
+        out_specs=spec,
+        check_vma=False,
+    )(plant, nominal, x0, w_all, maps)
+    return jax.tree_util.tree_map(lambda a: a[:n], out)
 
 
 def batched_receding_flights(

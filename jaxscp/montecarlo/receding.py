@@ -1,30 +1,33 @@
-"""`receding_scp` as a Monte Carlo strategy: `RecedingScp` (the SCP re-solved with cvxpy over the
-remaining horizon from every observed node) flown by `jaxscp.closed_loop.fly` through the sampled
-winds, the samples spread over an executor (`jaxscp.executor`: a local process pool, or a dask
-scheduler).
+"""The receding-horizon strategies as Monte Carlo strategies: `receding_scp` and its variants
+`receding_scp_halfspace` (a soft wall) and `receding_scp_warc` (`RecedingScp`: the SCP re-solved
+over the remaining horizon from every observed node) flown through the sampled winds, either
+with cvxpy (`closed_loop.fly`, the samples spread over an executor, `jaxscp.executor`: a local
+process pool or a dask scheduler; `evaluate`) or with the batched JAX solver of
+`jaxscp.batched.receding` in this process (`evaluate_batched`, `receding_backend = "batched"`).
 
 Every node runs a full SCP (up to `[scp] max_iterations` convex solves, warm-started from the
-previous plan): about one closed-loop sample per second and worker on the paper scenario, so it
-flies only the first `receding_samples` samples of each wind class's batch, the very winds every
-other strategy meets there. Per-sample metrics are those of `tracking.sample_metrics`:
-`jaxscp.metrics.flight_metrics` of the flown node states, ramps and sub-step path, plus
+previous plan): about one closed-loop sample per second and worker through cvxpy on the paper
+scenario, so they fly only the first `receding_samples` samples of each wind class's batch, the
+very winds every other strategy meets there. Per-sample metrics are those of
+`tracking.sample_metrics`: `jaxscp.metrics.flight_metrics` of the flown node states, ramps and
+sub-step path, plus
 
     solver_flagged  bool, some node's re-solve did not end with status ok
-                    ('virtual_control', 'max_iterations' or 'solver_failed')
+                    ('virtual_control', 'max_iterations', 'solver_failed', 'infeasible')
     flagged_nodes   number of such nodes
     failed_node     the first such node, -1 if none
 
 A re-solve that returns no plan keeps flying the previous plan; one that returns an unconverged
-plan flies it (`RecedingScp`). Flagged samples stay in every statistic. With a hard terminal
-and a fixed final force the last two re-solves (one or two intervals left, the first force fixed
-too) can meet x_final only with virtual control once the wind has moved the vehicle: on the
-paper scenario nearly every sample is flagged there; the manifest counts every node status.
-No adversarial search (no gradient through the cvxpy solves): the adversarial columns stay NaN.
+plan flies it (`RecedingScp`). Flagged samples stay in every statistic; the manifest counts
+every node status. The goal enters every re-solve as an exact penalty (`RecedingScp`), so the
+last re-solves stay feasible under wind and the miss is the terminal error. No adversarial
+search (no gradient through the solves): the adversarial columns stay NaN.
 
 Results do not depend on the executor: every flight starts from fresh solver state (cvxpy keeps
 the last Clarabel solver per problem and updates it in place, which changes the last digits of
 the next solve), so a flight is a function of its wind alone, whichever process flew it after
-whichever other flights.
+whichever other flights. The batched backend agrees with cvxpy to the solvers' tolerances
+(tests/test_batched_receding.py), not bit for bit.
 """
 
 from __future__ import annotations
@@ -39,16 +42,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxscp.batched.receding import OK, STATUSES, RecedingSettings, batched_receding_flights
 from jaxscp.closed_loop import Flight, fly
 from jaxscp.config import Scenario, ScpConfig
 from jaxscp.executor import Executor
 from jaxscp.metrics import flight_metrics
-from jaxscp.scp import ScpEngine
+from jaxscp.scp import HalfSpace, ScpEngine
 from jaxscp.simulate import SubstepMaps, substep_maps
 from jaxscp.strategies.replanning import RecedingScp
 from jaxscp.trajectory import Trajectory
 
-RECEDING_STRATEGIES = ("receding_scp",)
+RECEDING_STRATEGIES = ("receding_scp", "receding_scp_halfspace", "receding_scp_warc")
+BACKENDS = ("batched", "cvxpy")
+DEFAULT_SETTINGS = RecedingSettings()
 TASK_SAMPLES = 8  # flights per executor task: amortises pickling, keeps the workers balanced
 
 _memo = threading.local()  # per worker thread: cvxpy problems are not thread-safe
@@ -64,6 +70,8 @@ class RecedingTask:
     winds: np.ndarray
     n_substeps: int
     keep_paths: int = 0  # return the positions along the first `keep_paths` flights
+    walls: tuple[HalfSpace, ...] = ()  # receding_scp_halfspace
+    warc: bool = False  # receding_scp_warc
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -93,12 +101,27 @@ def _maps_for(scenario: Scenario, n_substeps: int) -> SubstepMaps:
     return maps[(scenario, n_substeps)]
 
 
+def variant(name: str, wall: HalfSpace) -> dict:
+    """The `RecedingScp` options of a receding strategy: walls or WARC."""
+    return {
+        "receding_scp": {},
+        "receding_scp_halfspace": {"walls": (wall,)},
+        "receding_scp_warc": {"warc": True},
+    }[name]
+
+
 def fly_receding(
-    engine: ScpEngine, nominal: Trajectory, wind: np.ndarray, maps: SubstepMaps
+    engine: ScpEngine,
+    nominal: Trajectory,
+    wind: np.ndarray,
+    maps: SubstepMaps,
+    walls: tuple[HalfSpace, ...] = (),
+    warc: bool = False,
 ) -> Flight:
     """One `RecedingScp` flight through wind (N, S, 3), from fresh solver state."""
     engine.reset_solver_state()
-    return fly(RecedingScp(engine=engine, nominal=nominal), engine.scenario, wind, maps)
+    strategy = RecedingScp(engine=engine, nominal=nominal, walls=walls, warc=warc)
+    return fly(strategy, engine.scenario, wind, maps)
 
 
 @partial(jax.jit, static_argnames=("dt",))
@@ -153,7 +176,9 @@ def fly_task(task: RecedingTask) -> TaskResult:
     winds = np.repeat(winds, task.n_substeps // P, axis=2)  # as tracking.expand_wind
     with warnings.catch_warnings(record=True) as caught:  # handed back, not printed by a worker
         warnings.simplefilter("always")
-        flights = [fly_receding(engine, task.nominal, w, maps) for w in winds]
+        flights = [
+            fly_receding(engine, task.nominal, w, maps, task.walls, task.warc) for w in winds
+        ]
     metrics, statuses = sample_metrics(task.scenario, flights)
     paths = np.stack([f.path[:, :3] for f in flights[: task.keep_paths]] or [np.zeros((0, 3))])
     return TaskResult(
@@ -173,12 +198,14 @@ def evaluate(
     n_substeps: int,
     keep_paths: int = 0,
     on_sample: Callable[[int], None] | None = None,
+    walls: tuple[HalfSpace, ...] = (),
+    warc: bool = False,
 ) -> tuple[dict[str, dict[str, np.ndarray]], np.ndarray, dict[str, int]]:
-    """Fly `receding_scp` through the winds (n, N, P, 3) of every wind class on `executor`, in
-    tasks of at most TASK_SAMPLES flights. Returns per class the per-sample metrics (n,), the
-    positions along the first `keep_paths` flights of the first class, and the count of every
-    node status over all flights ('ok', 'virtual_control', ...). `on_sample(count)` reports
-    finished flights."""
+    """Fly `receding_scp` (with `walls` or `warc`: its variants) through the winds
+    (n, N, P, 3) of every wind class on `executor`, in tasks of at most TASK_SAMPLES flights.
+    Returns per class the per-sample metrics (n,), the positions along the first `keep_paths`
+    flights of the first class, and the count of every node status over all flights ('ok',
+    'virtual_control', ...). `on_sample(count)` reports finished flights."""
     nominal = Trajectory(x=np.asarray(nominal.x), u=np.asarray(nominal.u), t=np.asarray(nominal.t))
     tasks, owners = [], []
     for c, (wind_class, w) in enumerate(winds.items()):
@@ -192,6 +219,8 @@ def evaluate(
                 winds=w[start : start + TASK_SAMPLES],
                 n_substeps=n_substeps,
                 keep_paths=int(np.clip(keep, 0, TASK_SAMPLES)),
+                walls=tuple(walls),
+                warc=warc,
             )
             tasks.append(task)
             owners.append(wind_class)
@@ -214,3 +243,58 @@ def evaluate(
     paths = [r.paths for r in results if len(r.paths)]  # only the first class's keep any
     kept = np.concatenate(paths)[:keep_paths] if paths else np.zeros((0, 0, 3))
     return metrics, kept, counts
+
+
+def evaluate_batched(
+    scenario: Scenario,
+    scp: ScpConfig,
+    nominal: Trajectory,
+    winds: Mapping[str, np.ndarray],
+    n_substeps: int,
+    keep_paths: int = 0,
+    on_sample: Callable[[int], None] | None = None,
+    walls: tuple[HalfSpace, ...] = (),
+    warc: bool = False,
+    settings: RecedingSettings = DEFAULT_SETTINGS,
+) -> tuple[dict[str, dict[str, np.ndarray]], np.ndarray, dict[str, int]]:
+    """`evaluate` with the batched JAX solver (`jaxscp.batched.receding`) in this process:
+    the same per-sample metrics, paths and node-status counts. A node the batched solver
+    flags is flown as `RecedingScp` flies it (an unconverged plan is flown, a failed re-solve
+    keeps the previous plan) and counted."""
+    maps = substep_maps(scenario, n_substeps)
+    metrics: dict[str, dict[str, np.ndarray]] = {}
+    counts = np.zeros(len(STATUSES), int)
+    kept = np.zeros((0, 0, 3))
+    for c, (wind_class, w) in enumerate(winds.items()):
+        wind = np.repeat(np.asarray(w, np.float64), n_substeps // np.shape(w)[2], axis=2)
+        flights = batched_receding_flights(
+            scenario, scp, nominal, wind, maps, settings, walls=tuple(walls), warc=warc
+        )
+        m = _metrics(
+            flights.x,
+            flights.u_start,
+            flights.u_end,
+            flights.path[..., :3],
+            jnp.asarray(scenario.centers, dtype=jnp.float64),
+            jnp.asarray(scenario.radii, dtype=jnp.float64),
+            jnp.asarray(scenario.x_final, dtype=jnp.float64),
+            float(scenario.dt),
+        )
+        out = {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
+        status = np.asarray(flights.status)
+        flagged = status != OK
+        n = len(status)
+        out["saturated"] = np.asarray(flights.saturated)
+        out["ratio_max"] = np.zeros(n)
+        out["ratio_peak_node"] = np.zeros(n, np.int32)
+        out["ratio_max_after_start"] = np.zeros(n)
+        out["solver_flagged"] = flagged.any(axis=1)
+        out["flagged_nodes"] = flagged.sum(axis=1)
+        out["failed_node"] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
+        metrics[wind_class] = out
+        counts += np.bincount(status.ravel(), minlength=len(STATUSES))
+        if c == 0 and keep_paths:
+            kept = np.asarray(flights.path[:keep_paths, :, :3])
+        if on_sample is not None:
+            on_sample(n)
+    return metrics, kept, {STATUSES[i]: int(k) for i, k in enumerate(counts) if k}

@@ -10,12 +10,15 @@ so the tracking strategies' adversarial column comes from a cross-entropy search
 profiles (`montecarlo.falsify`, `falsify_population` x `falsify_iterations` flights), reported
 in the manifest beside random sampling with the same number of flights.
 
-`receding_scp` (`montecarlo.receding`: the SCP re-solved with cvxpy at every node) flies the first
-`receding_samples` of the same batch through an executor: a local pool of `workers` processes, or
-the `dask.distributed` scheduler that `scheduler` (or `jaxscp run --scheduler`) names, connected
-before the study does any work (`prepare`). Its rows carry the same solver columns (present
-whenever a tracking or receding strategy is); no adversarial search for it either. The executor
-changes how fast, never what: the table is the same whichever executor flew the samples.
+`receding_scp`, `receding_scp_halfspace` (wall `receding_wall_normal . p <= receding_wall_offset`)
+and `receding_scp_warc` (`montecarlo.receding`: the SCP re-solved at every node) fly the first
+`receding_samples` of the same batch, with cvxpy through an executor (`receding_backend =
+"cvxpy"`: a local pool of `workers` processes, or the `dask.distributed` scheduler that
+`scheduler` (or `jaxscp run --scheduler`) names, connected before the study does any work,
+`prepare`) or with the batched JAX solver (`"batched"`). Their rows carry the same solver
+columns (present whenever a tracking or receding strategy is); no adversarial search for them
+either. The executor changes how fast, never what: the table is the same whichever executor
+flew the samples.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from jaxscp.config import W_MAX_LIMIT, ConfigError, Scenario, axis_indices, chec
 from jaxscp.executor import check_address, open_executor
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import adversarial, compare, receding, rollout, stats, tracking
+from jaxscp.scp import HalfSpace
 from jaxscp.wind import PER_INTERVAL, WIND_CLASSES, WindSpec, sample_wind
 
 log = logging.getLogger("jaxscp")
@@ -73,6 +77,9 @@ class MonteCarloConfig:
     receding_samples: int = 100  # per wind class (receding_scp): the first of the same `samples`
     scheduler: str = ""  # dask.distributed scheduler for receding_scp, tcp://HOST:PORT; "": local
     workers: int = 0  # local pool processes for receding_scp; 0: one per CPU core
+    receding_backend: Literal["cvxpy", "batched"] = "cvxpy"  # receding: executor or batched JAX
+    receding_wall_normal: tuple[float, float, float] = (0.0, 1.0, 0.0)  # receding_scp_halfspace
+    receding_wall_offset: float = 2.0  # m, its wall normal . p <= offset
 
     def __post_init__(self) -> None:
         for name in (
@@ -124,6 +131,8 @@ class MonteCarloConfig:
             )
         if self.scheduler:
             check_address(self.scheduler)
+        if np.linalg.norm(self.receding_wall_normal) == 0:
+            raise ConfigError("receding_wall_normal: must be non-zero")
         if not self.wind_classes:
             raise ConfigError("wind_classes: must name at least one class")
         for c in self.wind_classes:
@@ -145,8 +154,13 @@ class MonteCarloConfig:
 
     @property
     def receding_strategies(self) -> tuple[str, ...]:
-        """The strategies among `strategies` that run through the executor (cvxpy per node)."""
+        """The receding-horizon strategies among `strategies` (the executor or batched)."""
         return tuple(s for s in self.strategies if s in receding.RECEDING_STRATEGIES)
+
+    @property
+    def executor_strategies(self) -> tuple[str, ...]:
+        """The strategies that run through the executor (cvxpy per node)."""
+        return self.receding_strategies if self.receding_backend == "cvxpy" else ()
 
     @property
     def linear_strategies(self) -> tuple[str, ...]:
@@ -255,7 +269,7 @@ def prepare(cfg: MonteCarloConfig, options) -> AbstractContextManager:
     of `options` (the CLI's --scheduler) or of `cfg`, else a local pool of `cfg.workers`.
     Raises ConfigError when the scheduler cannot be reached."""
     scheduler = cfg.scheduler if options.scheduler is None else options.scheduler
-    if not cfg.receding_strategies:
+    if not cfg.executor_strategies:
         if scheduler:
             log.warning(
                 "montecarlo: scheduler %s not used (no strategy runs through the executor)",
@@ -366,48 +380,25 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
         if n_rec:
             receding_winds[wind_class] = np.concatenate(captured)[:n_rec]
         per_class[wind_class] = result
-    receding_entry = {}
+    receding_entry: dict[str, Any] = {}
     if n_rec:
         t0 = time.perf_counter()
         keep = min(cfg.figure_samples, n_rec)
         with _executor(ctx, cfg) as executor:
-            metrics, paths, statuses = _fly_receding(ctx, cfg, executor, receding_winds, keep)
+            entries = {}
+            for name in cfg.receding_strategies:
+                t1 = time.perf_counter()
+                metrics, paths, statuses = _fly_receding(
+                    ctx, cfg, executor, receding_winds, keep, name
+                )
+                seconds = time.perf_counter() - t1
+                for wind_class, m in metrics.items():
+                    per_class[wind_class][name] = m
+                if keep:
+                    tracking_paths[name] = paths
+                entries[name] = _receding_entry(cfg, name, executor, statuses, seconds, per_class)
         timings["receding_s"] = time.perf_counter() - t0
-        for wind_class, m in metrics.items():
-            per_class[wind_class]["receding_scp"] = m
-        if keep:
-            tracking_paths["receding_scp"] = paths
-        samples_run = n_rec * len(cfg.wind_classes)
-        rate = samples_run / max(timings["receding_s"], 1e-9)
-        if statuses.get("solver_failed"):
-            log.warning(
-                "montecarlo: receding_scp: %d re-solves without a plan (the previous plan was "
-                "flown on); those samples are flagged and kept in the statistics",
-                statuses["solver_failed"],
-            )
-        log.info(
-            "montecarlo: receding_scp, %d closed-loop samples on %s, %.3g samples/s (worker "
-            "start-up included); node statuses %s; no adversarial search for it (no gradient "
-            "through the cvxpy solves): adversarial columns NaN",
-            samples_run,
-            executor.description,
-            rate,
-            ", ".join(f"{k} {v}" for k, v in statuses.items()),
-        )
-        receding_entry = {
-            "receding": {
-                "samples_per_class": n_rec,
-                "closed_loop_samples": samples_run,
-                "samples_per_s": rate,
-                "executor": executor.description,
-                "node_statuses": statuses,
-                "solver_flagged": {
-                    wc: int(np.sum(per_class[wc]["receding_scp"]["solver_flagged"]))
-                    for wc in cfg.wind_classes
-                },
-                "adversarial": "skipped: no gradient through the cvxpy solves",
-            }
-        }
+        receding_entry = {"receding": entries}
     solver_strategies = (*plans, *cfg.receding_strategies)
     for wind_class in cfg.wind_classes:
         result = {name: per_class[wind_class][name] for name in cfg.strategies}
@@ -679,23 +670,55 @@ def _executor(ctx, cfg: MonteCarloConfig) -> AbstractContextManager:
     return nullcontext(opened) if opened is not None else prepare(cfg, ctx.options)
 
 
-def _fly_receding(ctx, cfg: MonteCarloConfig, executor, winds: dict[str, np.ndarray], keep: int):
+def _receding_entry(cfg, name, executor, statuses, seconds, per_class) -> dict[str, Any]:
+    """The manifest entry of one receding strategy, logged."""
+    samples_run = cfg.receding_samples * len(cfg.wind_classes)
+    rate = samples_run / max(seconds, 1e-9)
+    where = executor.description if cfg.receding_backend == "cvxpy" else "batched JAX solver"
+    if statuses.get("solver_failed") or statuses.get("infeasible"):
+        log.warning(
+            "montecarlo: %s: %d re-solves without a plan (the previous plan was flown on); "
+            "those samples are flagged and kept in the statistics",
+            name,
+            statuses.get("solver_failed", 0) + statuses.get("infeasible", 0),
+        )
+    log.info(
+        "montecarlo: %s, %d closed-loop samples on %s, %.3g samples/s (start-up and "
+        "compilation included); node statuses %s; no adversarial search for it: adversarial "
+        "columns NaN",
+        name,
+        samples_run,
+        where,
+        rate,
+        ", ".join(f"{k} {v}" for k, v in statuses.items()),
+    )
+    return {
+        "samples_per_class": cfg.receding_samples,
+        "closed_loop_samples": samples_run,
+        "samples_per_s": rate,
+        "backend": cfg.receding_backend,
+        "executor": where,
+        "node_statuses": statuses,
+        "solver_flagged": {
+            wc: int(np.sum(per_class[wc][name]["solver_flagged"])) for wc in cfg.wind_classes
+        },
+        "adversarial": "skipped: no gradient through the re-solves",
+    }
+
+
+def _fly_receding(
+    ctx, cfg: MonteCarloConfig, executor, winds: dict[str, np.ndarray], keep: int, name: str
+):
     from tqdm import tqdm
 
+    wall = HalfSpace(normal=cfg.receding_wall_normal, offset=cfg.receding_wall_offset)
+    options = receding.variant(name, wall)
     total = sum(len(w) for w in winds.values())
-    with tqdm(
-        total=total, disable=not ctx.options.progress, desc="receding_scp", unit="sample"
-    ) as bar:
-        return receding.evaluate(
-            executor,
-            ctx.study.scenario,
-            ctx.study.scp,
-            ctx.nominal,
-            winds,
-            cfg.n_substeps,
-            keep,
-            bar.update,
-        )
+    with tqdm(total=total, disable=not ctx.options.progress, desc=name, unit="sample") as bar:
+        args = (ctx.study.scenario, ctx.study.scp, ctx.nominal, winds, cfg.n_substeps, keep)
+        if cfg.receding_backend == "batched":
+            return receding.evaluate_batched(*args, bar.update, **options)
+        return receding.evaluate(executor, *args, bar.update, **options)
 
 
 def _samples_frame(strategy: str, wind_class: str, m: dict[str, np.ndarray]) -> pd.DataFrame:
