@@ -30,7 +30,10 @@ should be read as an order of magnitude. With no failure among the final samples
 estimate is 0 and no interval follows from it; `level_bound` then bounds P(F) by the upper
 end of the same interval for the lowest level L the search reached: {score <= L} contains F
 when L >= 0 (the final score is a certified lower bound of the clearance), so its
-probability bounds P(F) from above (asymptotically, as the interval itself).
+probability bounds P(F) from above (asymptotically, as the interval itself, and only when
+that event's effective sample size `level_effective_samples` is large: a proposal fitted to
+the search's worst winds can weight the event's samples so unevenly that the bound means
+nothing).
 """
 
 from __future__ import annotations
@@ -69,10 +72,17 @@ class Estimate:
     stages: int
     levels: tuple[float, ...]  # the score level of each stage
     level_bound: float  # CLT upper end for P(score <= the last level), an event containing F
+    level_effective_samples: float  # (sum Y)^2 / sum Y^2 of that event's terms
 
     @property
     def relative_error(self) -> float:
         return self.std_error / self.probability if self.probability > 0 else math.inf
+
+
+def _effective(y: np.ndarray) -> float:
+    """(sum y)^2 / sum y^2 (0 when every term is 0)."""
+    total = float(np.sum(y**2))
+    return float(np.sum(y)) ** 2 / total if total > 0 else 0.0
 
 
 def clt_interval(y: np.ndarray) -> tuple[float, float, float, float]:
@@ -270,7 +280,7 @@ def estimate(
         below[start : start + n] = np.where(s <= level, w, 0.0)
         hits += int(np.sum(s < 0))
     mean, se, low, high = clt_interval(y)
-    ess = float(np.sum(y) ** 2 / np.sum(y**2)) if hits else 0.0
+    ess = _effective(y)
     return Estimate(
         probability=mean,
         std_error=se,
@@ -283,6 +293,7 @@ def estimate(
         stages=len(levels),
         levels=levels,
         level_bound=clt_interval(below)[3] if level > 0 else high,
+        level_effective_samples=_effective(below) if level > 0 else ess,
     )
 
 

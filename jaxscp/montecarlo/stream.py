@@ -289,11 +289,12 @@ def exact_verdicts(
     valid: np.ndarray,
     below: float = -math.inf,
 ) -> tuple[dict[str, np.ndarray], float, int]:
-    """Metrics (c,) of a chunk's flights with exact collision verdicts; the exact min path
-    clearance of its valid flights whose certified lower bound lies below `below` (inf when
-    none) and how many flights were re-examined."""
+    """Metrics (c,) of a chunk's flights with exact collision verdicts, plus
+    `min_clearance_lower`, a certified lower bound of each flight's path clearance (exact where
+    re-examined); the exact min path clearance of its valid flights whose certified lower bound
+    lies below `below` (inf when none); and how many flights were re-examined."""
     metrics, lower = rollout.fly_batch_bounded(plant, ref, policy, wind, eta0, with_ratio)
-    m, lower = metrics.to_numpy(), np.asarray(lower)
+    m, lower = metrics.to_numpy(), np.array(lower)
     clear = m["min_clearance_path"] = m["min_clearance_path"].copy()
     open_verdict = valid & (lower < 0) & (clear >= 0)
     candidate = valid & (lower < min(below, float(np.min(clear[valid]))))
@@ -308,6 +309,8 @@ def exact_verdicts(
         clear[rows[verdict]] = exact[verdict]
         m["collided"] = m["collided"].copy()
         m["collided"][rows[verdict]] = exact[verdict] < 0
+        lower[rows] = exact
+    m["min_clearance_lower"] = lower
     return m, exact_min, len(rows)
 
 
