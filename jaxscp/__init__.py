@@ -30,6 +30,8 @@ _EXPORTS = {
     "Affine": "jaxscp.control",
     "evaluate": "jaxscp.evaluation",
     "Evaluation": "jaxscp.evaluation",
+    "fly": "jaxscp.evaluation",
+    "RecordedFlight": "jaxscp.evaluation",
     "load_funnel": "jaxscp.montecarlo.rollout",
     "load_study": "jaxscp.study",
     "run_study": "jaxscp.study",
@@ -47,7 +49,9 @@ if TYPE_CHECKING:
     from jaxscp.control import Affine as Affine
     from jaxscp.control import Controller as Controller
     from jaxscp.evaluation import Evaluation as Evaluation
+    from jaxscp.evaluation import RecordedFlight as RecordedFlight
     from jaxscp.evaluation import evaluate as evaluate
+    from jaxscp.evaluation import fly as fly
     from jaxscp.lqr import LqrConfig as LqrConfig
     from jaxscp.montecarlo.rollout import load_funnel as load_funnel
     from jaxscp.planning import plan as plan

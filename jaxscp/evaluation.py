@@ -134,6 +134,77 @@ def _fly_piece(piece: _Piece) -> Any:
     )
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RecordedFlight:
+    """One flight flown by the evaluator's kernel, with its path recorded."""
+
+    t: np.ndarray  # (N S + 1,), s: the start and every sub-step end
+    x: np.ndarray  # (N S + 1, 6): position (m), velocity (m/s) at those times
+    u_start: np.ndarray  # (N, 3), N: each interval's applied (saturated) ramp start
+    u_end: np.ndarray  # (N, 3), N: and end
+    metrics: Mapping[str, float]  # `rollout.SampleMetrics` of the flight (sampled clearance)
+
+
+def fly(
+    controller: Any,
+    scenario: Scenario,
+    nominal: Trajectory,
+    wind: Any,
+    *,
+    n_substeps: int = 20,
+    wind_axes: str = "xyz",
+) -> RecordedFlight:
+    """Fly one controller (a `Controller` or a funnel) through `wind` (N, P, 3): held over P
+    equal parts of every interval (P divides n_substeps), along `wind_axes`; the same kernel
+    as `evaluate`, so its metrics are those `evaluate` gives this wind (clearance at the
+    sub-step ends)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxscp.montecarlo import rollout
+    from jaxscp.wind import WindSpec
+
+    wind = np.asarray(wind, dtype=float)
+    N = scenario.n_intervals
+    if wind.ndim != 3 or wind.shape[0] != N or wind.shape[2] != 3 or n_substeps % wind.shape[1]:
+        raise ConfigError(
+            f"wind: needs shape ({N}, P, 3) with P dividing n_substeps = {n_substeps}, "
+            f"got {wind.shape}"
+        )
+    if not np.all(np.isfinite(wind)):
+        raise ConfigError("wind: must be finite")
+    setup = _Setup(
+        scenario=scenario,
+        x_nom=np.asarray(nominal.x, dtype=float),
+        u_nom=np.asarray(nominal.u, dtype=float),
+        controllers={"flight": controller},
+        spec=WindSpec(
+            w_max=float(np.max(np.linalg.norm(wind, axis=-1))),
+            axes=axis_indices(wind_axes),
+            n_intervals=N,
+            n_substeps=n_substeps,
+            dt=scenario.dt,
+        ),
+        seed=0,
+        x64=bool(jax.config.read("jax_enable_x64")),
+    )
+    plant, flights = setup.flights()
+    ref, policy, with_ratio = flights["flight"]
+    dtype = ref.x_nom.dtype
+    w = jnp.asarray(wind, dtype)[None]
+    metrics, rec = rollout.fly_batch(
+        plant, ref, policy, w, jnp.zeros((1, 6), dtype), with_ratio, record=True
+    )
+    states = np.asarray(rec["states"][0], dtype=float).reshape(N * n_substeps, 6)
+    return RecordedFlight(
+        t=scenario.dt * np.arange(N * n_substeps + 1) / n_substeps,
+        x=np.vstack([np.asarray(ref.x_nom[0], dtype=float), states]),
+        u_start=np.asarray(rec["u_start"][0], dtype=float),
+        u_end=np.asarray(rec["u_end"][0], dtype=float),
+        metrics={k: v[0].item() for k, v in metrics.to_numpy().items()},
+    )
+
+
 def _is_funnel(controller: Any) -> bool:
     """A funnel (`jaxscp.funnel.Funnel`, or `load_funnel`'s form of a funnel.npz)."""
     return all(hasattr(controller, a) for a in ("x_nom", "u_nom", "Q", "c", "gains"))

@@ -234,3 +234,32 @@ def test_a_dask_cluster_flies_the_same_evaluation(example):
     ) as cluster:
         with DaskExecutor(cluster.scheduler_address) as dask:
             _assert_same(*_pool_and_in_process(example, dask))
+
+
+def test_one_flight_is_the_evaluated_one(example):
+    """js.fly of sample 3 of a class: the metrics js.evaluate gives it, bit for bit, and a
+    recorded path whose clearance is the metric's."""
+    scenario, nominal, pid = example["scenario"], example["nominal"], example["Pid"]()
+    cls, S = "sinusoid", 20
+    out = js.evaluate(
+        {"pid": pid},
+        scenario,
+        nominal,
+        wind=js.WindConfig(w_max=1.0, axes="y"),
+        wind_classes=cls,
+        n=4,
+        exactness="sampled",
+    )
+    spec = WindSpec(w_max=1.0, axes=(1,), n_intervals=scenario.n_intervals, n_substeps=S, dt=0.4)
+    wind = np.asarray(sample_wind(named_key(0, "wind", cls), jnp.arange(4), cls, spec))[3]
+    flight = js.fly(pid, scenario, nominal, wind, wind_axes="y")
+    for name, value in flight.metrics.items():
+        assert value == out.samples[cls]["pid"][name][3], name
+    p = flight.x[:, :3]
+    clearance = min(
+        np.min(np.linalg.norm(p - s.center, axis=1)) - s.radius for s in scenario.obstacles
+    )
+    assert clearance == pytest.approx(flight.metrics["min_clearance_path"], abs=1e-12)
+    assert flight.t[-1] == pytest.approx(scenario.t_final) and len(flight.t) == len(flight.x)
+    with pytest.raises(js.ConfigError, match="wind: needs shape"):
+        js.fly(pid, scenario, nominal, wind[:-1])
