@@ -38,6 +38,8 @@ SUPPLEMENT: dict[str, str] = {
     "piecewise_interval, piecewise_substep, bang_bang, sinusoid, telegraph, one_minus_cos",
     "MonteCarloConfig.seed": "random seed of the sampled winds (the same seed, the same samples)",
     "MonteCarloConfig.dtype": "floating-point precision of the vmapped rollouts",
+    "RareEventsConfig.wind_classes": "wind profile classes of the validation, as "
+    "[montecarlo] wind_classes",
 }
 
 
