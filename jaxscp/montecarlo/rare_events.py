@@ -89,7 +89,7 @@ class RareEventsConfig:
     elite_fraction: float = 0.1  # cross-entropy elite share per stage
     stages: int = 20  # at most this many cross-entropy stages
     funnel_file: str | None = None  # funnel.npz: also IS estimates of the funnel's collisions
-    funnel_wind_classes: tuple[str, ...] = ()  # funnel estimates: these classes (empty: wind_classes)
+    funnel_wind_classes: tuple[str, ...] = ()  # the funnel rows' classes (empty: wind_classes)
     funnel_stages: int = 8  # at most this many cross-entropy stages for the funnel
 
     def __post_init__(self) -> None:
