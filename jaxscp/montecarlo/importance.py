@@ -96,7 +96,7 @@ def clt_interval(y: np.ndarray) -> tuple[float, float, float, float]:
 
 @dataclasses.dataclass(frozen=True)
 class Failure:
-    """A strategy's failure score on winds from standard normal variates."""
+    """A strategy's failure score on the winds of variates on the unit cube (eta0 = 0)."""
 
     plant: rollout.Plant
     ref: rollout.Reference
