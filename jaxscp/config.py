@@ -322,11 +322,21 @@ def _paper_scenario() -> Scenario:
     )
 
 
-PRESETS: dict[str, Any] = {"paper": _paper_scenario}
+def _paper_planar_scenario() -> Scenario:
+    return dataclasses.replace(
+        _paper_scenario(),
+        x_min=(-10.0, -10.0, 0.0, -50.0, -50.0, 0.0),
+        x_max=(10.0, 10.0, 0.0, 50.0, 50.0, 0.0),
+    )
+
+
+PRESETS: dict[str, Any] = {"paper": _paper_scenario, "paper_planar": _paper_planar_scenario}
 
 
 def preset(name: str) -> Scenario:
-    """A named scenario preset (`paper`: the thesis's section 6.1)."""
+    """A named scenario preset: `paper`, the thesis's section 6.1 (a free 3-D box, where the
+    fuel optimum dives under the spheres); `paper_planar`, the same with z and v_z pinned to 0,
+    as every paper study flies it."""
     if name not in PRESETS:
         raise ConfigError(f"scenario.preset: unknown preset {name!r} (known: {', '.join(PRESETS)})")
     return PRESETS[name]()

@@ -232,8 +232,9 @@ def tables() -> list[Table]:
         type="one of " + ", ".join(_toml(p) for p in PRESETS),
         default="unset",
         literal=False,
-        doc="start from this named scenario (paper: the thesis's scenario); "
-        "the other keys of the table override it",
+        doc="start from this named scenario (paper: the thesis's scenario, a free 3-D box; "
+        "paper_planar: the same with z and v_z pinned to 0); the other keys of the table "
+        "override it",
     )
     scenario = dataclasses.replace(scenario, keys=(preset, *scenario.keys))
     wind_users = " and ".join(f"[{k}]" for k in WIND_SECTIONS)

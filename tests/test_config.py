@@ -184,3 +184,10 @@ def test_configs_are_frozen_and_keyword_only():
     with pytest.raises(TypeError):
         Sphere((0.0, 0.0, 0.0), 1.0)  # type: ignore[misc]
     assert Scenario.__dataclass_params__.frozen and ScpConfig.__dataclass_params__.frozen
+
+
+def test_planar_preset_is_what_the_paper_study_flies(paper):
+    assert preset("paper_planar") == paper.scenario
+    assert dataclasses.replace(
+        preset("paper_planar"), x_min=preset("paper").x_min, x_max=preset("paper").x_max
+    ) == preset("paper")
