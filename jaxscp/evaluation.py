@@ -190,6 +190,8 @@ def fly(
     )
     plant, flights = setup.flights()
     ref, policy, with_ratio = flights["flight"]
+    if not _is_funnel(controller):
+        _check_controller("flight", controller, ref)
     dtype = ref.x_nom.dtype
     w = jnp.asarray(wind, dtype)[None]
     metrics, rec = rollout.fly_batch(
@@ -203,6 +205,40 @@ def fly(
         u_end=np.asarray(rec["u_end"][0], dtype=float),
         metrics={k: v[0].item() for k, v in metrics.to_numpy().items()},
     )
+
+
+def _check_controller(name: str, controller: Controller, ref: Any) -> None:
+    """One traced step of the controller (no computation): a ConfigError naming it if it
+    fails, gives ramps other than two (3,) forces, or changes its memory's shapes."""
+    import jax
+
+    from jaxscp.montecarlo import rollout
+
+    x = jax.ShapeDtypeStruct((6,), ref.x_nom.dtype)
+    k = jax.ShapeDtypeStruct((), "int32")
+    policy = rollout.ControllerPolicy(controller)
+    try:
+        memory = jax.eval_shape(lambda p, x0: p.controller.init(x0), policy, x)
+        ramp, after = jax.eval_shape(
+            lambda p, k, x, m: p.controller.step(k, x, m, ref), policy, k, x, memory
+        )
+    except Exception as err:
+        reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise ConfigError(f"controllers[{name!r}]: init/step failed: {reason}") from None
+    shapes = jax.tree.map(lambda a: (a.shape, str(a.dtype)), ramp)
+    if not (isinstance(ramp, tuple) and len(ramp) == 2 and all(s[0] == (3,) for s in shapes)):
+        raise ConfigError(
+            f"controllers[{name!r}]: step must return ((u_start (3,), u_end (3,)), memory), "
+            f"got a ramp of {shapes}"
+        )
+    before = jax.tree.map(lambda a: a.shape, memory)
+    if jax.tree.structure(memory) != jax.tree.structure(after) or before != jax.tree.map(
+        lambda a: a.shape, after
+    ):
+        raise ConfigError(
+            f"controllers[{name!r}]: step must return its memory with init's shapes "
+            f"{before}, got {jax.tree.map(lambda a: a.shape, after)}"
+        )
 
 
 def _is_funnel(controller: Any) -> bool:
@@ -281,6 +317,9 @@ def evaluate(
         x64=bool(jax.config.read("jax_enable_x64")),
     )
     plant, flights = setup.flights()
+    for name, c in controllers.items():
+        if not _is_funnel(c):
+            _check_controller(name, c, flights[name][0])
     samples: dict[str, Any] = {}
     for wind_class in classes:
         if executor is None:

@@ -263,3 +263,46 @@ def test_one_flight_is_the_evaluated_one(example):
     assert flight.t[-1] == pytest.approx(scenario.t_final) and len(flight.t) == len(flight.x)
     with pytest.raises(js.ConfigError, match="wind: needs shape"):
         js.fly(pid, scenario, nominal, wind[:-1])
+
+
+@dataclasses.dataclass(frozen=True)
+class OneForce(js.Controller):
+    def step(self, k, x, memory, ref):
+        return ref.u_nom[k], memory
+
+
+@dataclasses.dataclass(frozen=True)
+class Growing(js.Controller):
+    def init(self, x0):
+        return jnp.zeros(1)
+
+    def step(self, k, x, memory, ref):
+        return (ref.u_nom[k], ref.u_nom[k + 1]), jnp.concatenate([memory, memory])
+
+
+@dataclasses.dataclass(frozen=True)
+class Broken(js.Controller):
+    def step(self, k, x, memory, ref):
+        return (x[:3] @ jnp.ones(4), ref.u_nom[k]), memory
+
+
+@dataclasses.dataclass(frozen=True)
+class Exploding(js.Controller):
+    def step(self, k, x, memory, ref):
+        du = jnp.full(3, jnp.nan) * (k == 7)
+        return (ref.u_nom[k] + du, ref.u_nom[k + 1] + du), memory
+
+
+@pytest.mark.parametrize(
+    "controller, message",
+    [
+        (OneForce(), r"controllers\['bad'\]: step must return \(\(u_start"),
+        (Growing(), r"controllers\['bad'\]: step must return its memory with init's shapes"),
+        (Broken(), r"controllers\['bad'\]: init/step failed"),
+        (Exploding(), r"bad: 16 of 16 flights have non-finite states"),
+    ],
+)
+def test_a_faulty_controller_is_named(nominal, controller, message):
+    scenario = js.preset("paper_planar")
+    with pytest.raises(js.ConfigError, match=message):
+        js.evaluate({"bad": controller}, scenario, nominal, wind=js.WindConfig(w_max=1.0), n=16)

@@ -1051,6 +1051,14 @@ def refine(
         }
         for name in flights
     }
+    for name, m in results.items():
+        broken = ~np.isfinite(m["fuel"]) | ~np.isfinite(m["terminal_error"])
+        broken |= np.isnan(m["min_clearance_path"])
+        if broken.any():
+            raise ConfigError(
+                f"{name}: {int(broken.sum())} of {len(broken)} flights have non-finite states "
+                f"or forces (first: sample {int(np.argmax(broken))}); no statistic is computed"
+            )
     if exactness == "sampled":
         return results
     counts = {
