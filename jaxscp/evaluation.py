@@ -42,6 +42,14 @@ class Evaluation:
         ]
         return summary_table(rows)
 
+    def comparisons(self, pairs: Sequence[tuple[str, str]] | None = None) -> pd.DataFrame:
+        """Paired comparisons per wind class (every pair, or `pairs`): the exact McNemar test on
+        the collision outcomes and the paired fuel difference with its interval
+        (`montecarlo.compare`); valid because every controller met the same winds."""
+        from jaxscp.montecarlo.compare import compare
+
+        return compare(self.samples, pairs)
+
     def frame(self, controller: str, wind_class: str) -> pd.DataFrame:
         """The per-sample metrics of one controller in one wind class, a row per sample."""
         import pandas as pd

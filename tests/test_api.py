@@ -306,3 +306,17 @@ def test_a_faulty_controller_is_named(nominal, controller, message):
     scenario = js.preset("paper_planar")
     with pytest.raises(js.ConfigError, match=message):
         js.evaluate({"bad": controller}, scenario, nominal, wind=js.WindConfig(w_max=1.0), n=16)
+
+
+def test_comparisons_pair_the_same_winds(example):
+    import scipy.stats
+
+    evaluation = example["evaluation"]
+    row = evaluation.comparisons().iloc[0]
+    lqr = evaluation.samples["piecewise_interval"]["lqr"]["collided"]
+    pid = evaluation.samples["piecewise_interval"]["pid"]["collided"]
+    assert (row["strategy_a"], row["strategy_b"]) == ("lqr", "pid")
+    assert row["a_only"] == np.sum(lqr & ~pid) and row["b_only"] == np.sum(pid & ~lqr)
+    discordant = int(row["a_only"] + row["b_only"])
+    p = scipy.stats.binomtest(int(row["a_only"]), discordant, 0.5).pvalue
+    assert row["mcnemar_exact_p"] == pytest.approx(p, rel=1e-9)
