@@ -1,9 +1,10 @@
 """`jaxscp bench --latency`: how long a user waits for a nominal plan from the shell.
 
 Whole processes of `jaxscp run studies/nominal.toml` (the paper scenario, no sections), timed
-from spawn to exit: the median of `repeats` runs after a warm-up, with the XLA compilation
-cache warm and with it off, against the SCP solve those runs report (the baseline measured in
-the same run). One more process, run with `python -X importtime` and counting JAX's
+from spawn to exit (wall time, and CPU time, user + system, which other load on the machine
+inflates less): the median of `repeats` runs after a warm-up, with the XLA compilation cache
+warm and with it off, against the SCP solve those runs report (the baseline measured in the
+same run). One more process, run with `python -X importtime` and counting JAX's
 compilation events, gives the time spent importing (in all, and per heavy package) and how
 many XLA programs the study compiles; whether it loaded JAX, dask, pandas or matplotlib is a
 row each. Rows go to RESULTS/bench/latency.csv in the columns of bench.csv.
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -91,16 +93,19 @@ def _env(cache: bool) -> dict[str, str]:
 
 
 def _jaxscp(command: str, args: Sequence[str], env: Mapping[str, str], *flags: str):
-    """One `jaxscp` process: (wall s from spawn to exit, completed process)."""
+    """One `jaxscp` process: (wall s from spawn to exit, its CPU s, completed process)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     done = subprocess.run(
         [sys.executable, *flags, "-c", command, *args], env=env, capture_output=True, text=True
     )
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
     if done.returncode != 0:
         tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
         raise RuntimeError(f"jaxscp {' '.join(args)}: exit status {done.returncode}: {tail}")
-    return wall, done
+    return wall, cpu, done
 
 
 def _solve_s(results: Path, name: str) -> float:
@@ -108,7 +113,8 @@ def _solve_s(results: Path, name: str) -> float:
 
 
 def latency_rows(study: Path = NOMINAL_STUDY, repeats: int = 3) -> list[tuple]:
-    """The latency rows (name, value, unit, baseline, baseline_value, ratio) of `study`."""
+    """The latency rows (name, value, unit, baseline, baseline_value, ratio) of `study`: wall
+    and CPU time (user + system, less sensitive to other load on the machine) per process."""
     study = Path(study)
     name = _study_name(study)
     rows: list[tuple] = []
@@ -116,51 +122,43 @@ def latency_rows(study: Path = NOMINAL_STUDY, repeats: int = 3) -> list[tuple]:
         results = Path(tmp) / "results"
         args = ["run", str(study), "--results", str(results), "--quiet"]
         _jaxscp(_RUN_MAIN, args, _env(cache=True))  # warm-up: disk caches, the XLA cache
-        walls: dict[str, float] = {}
+        timed: dict[str, tuple[float, float]] = {}
         solves = []
         for label, cache in (("cache_warm", True), ("cache_off", False)):
-            times = []
+            runs = []
             for _ in range(repeats):
-                times.append(_jaxscp(_RUN_MAIN, args, _env(cache))[0])
+                runs.append(_jaxscp(_RUN_MAIN, args, _env(cache))[:2])
                 solves.append(_solve_s(results, name))
-            walls[label] = statistics.median(times)
+            timed[label] = tuple(statistics.median(r[i] for r in runs) for i in (0, 1))
         solve = statistics.median(solves)
-        for label, wall in walls.items():
-            rows.append((f"{name}_process_s_{label}", wall, "s", f"{name}_scp_solve_s", solve))
-        rows.append((f"{name}_scp_solve_s", solve, "s", "", None))
+        base = f"{name}_scp_solve_s"
+        for label, (wall, cpu) in timed.items():
+            rows.append((f"{name}_process_s_{label}", wall, "s", base, solve))
+            rows.append((f"{name}_process_cpu_s_{label}", cpu, "s", base, solve))
+        rows.append((base, solve, "s", "", None))
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-c", "pass"], check=True)
         rows.append(("python_start_s", time.perf_counter() - t0, "s", "", None))
 
         report = Path(tmp) / "report.json"
+        imports: dict[str, float] = {}
+        modules: dict[str, bool] = {}
         for label, cache in (("cache_warm", True), ("cache_off", False)):
-            _, done = _jaxscp(
-                _RUN_INSTRUMENTED, [str(report), *args], _env(cache), "-X", "importtime"
-            )
+            flags = ("-X", "importtime")
+            done = _jaxscp(_RUN_INSTRUMENTED, [str(report), *args], _env(cache), *flags)[2]
             info = json.loads(report.read_text())
             compiled, hits = info["events"].get(_COMPILED, 0), info["events"].get(_CACHE_HIT, 0)
             rows.append((f"{name}_xla_programs_{label}", compiled, "programs", "", None))
             rows.append((f"{name}_xla_cache_hits_{label}", hits, "programs", "", None))
             if label == "cache_warm":
-                imports = import_times(done.stderr)
-                warm = walls["cache_warm"]
-                rows.append(
-                    (
-                        f"{name}_imports_s",
-                        imports["total"],
-                        "s",
-                        f"{name}_process_s_cache_warm",
-                        warm,
-                    )
-                )
-                for module in WATCHED:
-                    rows.append(
-                        (f"{name}_loads_{module}", int(info["modules"][module]), "bool", "", None)
-                    )
-                    if info["modules"][module]:
-                        rows.append(
-                            (f"{name}_imports_s_{module}", imports.get(module, 0.0), "s", "", None)
-                        )
+                imports, modules = import_times(done.stderr), info["modules"]
+        warm = f"{name}_process_s_cache_warm"
+        rows.append((f"{name}_imports_s", imports["total"], "s", warm, timed["cache_warm"][0]))
+        for module in WATCHED:
+            if modules[module]:
+                rows.append((f"{name}_imports_s_{module}", imports.get(module, 0.0), "s", "", None))
+        for module in WATCHED:
+            rows.append((f"{name}_loads_{module}", int(modules[module]), "bool", "", None))
     return [(*r, r[1] / r[4] if r[4] else None) for r in rows]
 
 

@@ -25,11 +25,15 @@ ROOT = Path(__file__).parent.parent
 
 
 def _python(script: str, **env: str) -> str:
-    """stdout of `script` in a fresh process (no JAX imported there yet)."""
+    """stdout of `script` in a fresh process (no JAX imported there yet), with `env` added;
+    without the tests' own compilation cache setting when `env` sets the CLI's."""
+    base = dict(os.environ)
+    if "JAXSCP_CACHE_DIR" in env:
+        base.pop("JAX_COMPILATION_CACHE_DIR", None)
     done = subprocess.run(
         [sys.executable, "-c", script],
         cwd=ROOT,
-        env={**os.environ, **env},
+        env={**base, **env},
         capture_output=True,
         text=True,
     )
@@ -147,6 +151,7 @@ def test_latency_bench_writes_its_rows(tmp_path):
     solve = values["nominal_scp_solve_s"]
     for label in ("cache_warm", "cache_off"):
         assert values[f"nominal_process_s_{label}"] > solve > 0
+        assert values[f"nominal_process_cpu_s_{label}"] > solve
         assert values[f"nominal_xla_programs_{label}"] == 0
     assert 0 < values["nominal_imports_s"] < values["nominal_process_s_cache_warm"]
     assert values["nominal_loads_jax"] == 0 and values["nominal_loads_cvxpy"] == 1
