@@ -69,7 +69,7 @@ class RecedingSettings:
     iterations: int = 40  # ADMM iterations per subproblem (warm-started)
     polish_steps: int = 6  # Newton steps per polish chain (two chains)
     retry_rounds: int = 10
-    retry_iterations: int = 150
+    retry_iterations: int = 400  # (a slow ADMM tail: one WARC subproblem needed ~400)
     sigma: float = 1.0e7  # augmented-Lagrangian penalty of the polish's equalities
     eps_abs: float = 1.0e-9
     eps_rel: float = 1.0e-9
