@@ -7,7 +7,7 @@ The evaluator with continuous-time clearance (`rollout.evaluate`, exactness "ver
 studies' default, and "all") is timed against itself with sampled clearance on the same winds
 and chunks, with how many flights per 1e4 it re-examined and its largest correction.
 The streamed brute force (`montecarlo.stream`) runs in one child process per sample count, so
-each peak RSS (the child's own getrusage high-water mark) is comparable: memory flat in the
+each peak RSS (the child's own high-water mark, VmHWM) is comparable: memory flat in the
 sample count, and its rollouts/s against the in-memory evaluator's.
 Without --quick also the solver strategies: batched tracking-style SCP, and receding-horizon
 SCP through the executors (a local process pool, a dask LocalCluster), each against cvxpy one
@@ -205,8 +205,23 @@ def stream_child(n: int, chunk: int, nominal_npz: str) -> dict[str, float]:
     t0 = time.perf_counter()
     out = stream.stream(plant, flights, batch, n, chunk)["lqr"]
     rate = n / (time.perf_counter() - t0)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
-    return {"samples_per_s": rate, "collisions": int(out.summary.collisions), "peak_rss": peak}
+    return {
+        "samples_per_s": rate,
+        "collisions": int(out.summary.collisions),
+        "peak_rss": _peak_rss(),
+    }
+
+
+def _peak_rss() -> int:
+    """This process's peak resident set size in bytes: VmHWM of /proc/self/status (reset by
+    exec), else getrusage (whose ru_maxrss Linux carries over from the forking parent)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024  # kB
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
 
 
 _CHILD = (
