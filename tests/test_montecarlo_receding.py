@@ -217,6 +217,7 @@ def test_section_rows_and_solver_columns(small, tmp_path):
     assert (tmp_path / "figures" / "flights_receding_scp.png").stat().st_size > 1000
 
 
+@pytest.mark.slow  # ~35 s: a compile of its own; tests/test_batched_receding.py agrees by default
 def test_batched_backend_flies_the_cvxpy_rows(small, tmp_path):
     """receding_backend = "batched": the three receding strategies' samples agree with the
     cvxpy backend's (the reference) on the same winds: collided flags equal, path clearance to
