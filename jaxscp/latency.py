@@ -31,7 +31,16 @@ NOMINAL_STUDY = Path(__file__).resolve().parent.parent / "studies" / "nominal.to
 COLUMNS = ["name", "value", "unit", "baseline", "baseline_value", "ratio"]
 
 # packages whose import a nominal plan should not pay for, or pays the most for
-WATCHED = ("jax", "dask", "distributed", "pandas", "matplotlib", "cvxpy", "scipy.stats")
+WATCHED = (
+    "jax",
+    "dask",
+    "distributed",
+    "pandas",
+    "matplotlib",
+    "matplotlib.pyplot",
+    "cvxpy",
+    "scipy.stats",
+)
 _COMPILED = "/jax/core/compile/backend_compile_duration"  # each XLA program, cached or not
 _CACHE_HIT = "/jax/compilation_cache/cache_hits"
 

@@ -70,7 +70,7 @@ def montecarlo_table(summary: pd.DataFrame) -> str:
 
 
 def bench_table(bench: pd.DataFrame) -> str:
-    """`bench.csv` as a Markdown table."""
+    """`bench.csv` (or `latency.csv`, in the same columns) as a Markdown table."""
     header = ["measure", "value", "unit", "baseline", "baseline value", "ratio"]
     rows = [
         [
@@ -143,6 +143,7 @@ TABLES: dict[str, tuple[str, Callable[[pd.DataFrame], str]]] = {
     "DRAG_TABLE": ("paper_drag/strategies.csv", strategies_table),
     "MC_TABLE": ("montecarlo/summary.csv", montecarlo_table),
     "BENCH_TABLE": ("bench/bench.csv", bench_table),
+    "LATENCY_TABLE": ("bench/latency.csv", bench_table),
 }
 
 
