@@ -640,6 +640,16 @@ def test_results_root_that_is_a_file(tmp_path, capsys):
     assert results.read_text() == "not a folder"
 
 
+@pytest.mark.parametrize("latency", [False, True], ids=["throughput", "latency"])
+def test_bench_checks_its_results_root_first(tmp_path, capsys, latency):
+    """Both benches refuse a results root that is a file before measuring anything."""
+    results = tmp_path / "results"
+    results.write_text("not a folder")
+    rc = main(["bench", "--results", str(results), "--quick", *(["--latency"] * latency)])
+    assert rc == 2
+    assert_one_line_error(capsys.readouterr().err, str(results), "is a file, not a folder")
+
+
 def test_results_root_below_a_file(tmp_path, capsys):
     study = tmp_path / "paper.toml"
     study.write_text(foundation_toml())
