@@ -62,7 +62,7 @@ class RecedingSettings:
     rho_dyn: float = 1.0e3  # dynamics and goal rows (near-equalities)
     rho_fuel: float = 1.0
     rho_trust: float = 1.0
-    rho_box: float = 1.0
+    rho_box: float = 10.0  # (1.0 stalls where a plan rides a state bound)
     rho_obs: float = 1.0e2
     rho_wall: float = 1.0e2
     alpha: float = 1.6  # over-relaxation
