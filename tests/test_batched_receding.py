@@ -109,12 +109,16 @@ def agreement(small, variant, wind):
             np.asarray(scenario.x_final, float),
             scenario.dt,
         )
-        cvx_status = [s.split(" ")[0] for s in flight.statuses]
+        # cvxpy reports an infeasible subproblem as a solver failure with Clarabel's status;
+        # its only hard row a state can break is X_0's box, which the batched solver checks
+        cvx_status = [
+            "infeasible" if "status 'infeasible'" in s else s.split(" ")[0] for s in flight.statuses
+        ]
         out.append(
             dict(
                 cvx_plans=rec.plans,
                 plans=np.asarray(batched.plans[i]),
-                cvx_status=["ok" if s == "ok" else s for s in cvx_status],
+                cvx_status=cvx_status,
                 status=[br.STATUSES[s] for s in np.asarray(batched.status[i])],
                 cvx_collided=bool(ref.collided),
                 collided=bool(mine.collided),
