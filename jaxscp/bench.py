@@ -468,9 +468,9 @@ def run_bench(results_root: Path, quick: bool) -> Path:
             table.append(
                 ("tracking_scp_margin_ok_share", r["ok_share"], "fraction", "", np.nan, np.nan)
             )
-        from jaxscp.batched.bench import receding_bench_rows  # batched receding SCP vs cvxpy
+        from jaxscp.batched.bench import receding_bench_rows as batched_receding_rows
 
-        table.extend(receding_bench_rows(scenario, study.scp, nominal, 64, n_substeps=S))
+        table.extend(batched_receding_rows(scenario, study.scp, nominal, 64, n_substeps=S))
         # receding-horizon SCP through the executors, the LQR rows' first winds
         table.extend(_receding_rows(scenario, study.scp, nominal, np.asarray(wind_large[:32]), S))
     table.append(("max_abs_diff_numpy_min_clearance", agree_np, "m", "", np.nan, np.nan))
