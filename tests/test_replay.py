@@ -152,10 +152,16 @@ def test_a_receding_replay_is_its_task_flown_again(small, tmp_path):  # noqa: F8
     """receding_scp on the 6-interval scenario: sample 2 flown again as the task that flew it
     (with the linear strategies' chunks giving its wind) has its batch row's metrics."""
     study, nominal = small
-    cfg = receding_config(receding_samples=3, wind_classes=["bang_bang"])
+    variants = ("receding_scp", "receding_scp_halfspace", "receding_scp_warc")
+    cfg = receding_config(
+        strategies=["lqr", *variants], receding_samples=3, wind_classes=["bang_bang"]
+    )
     _, _, samples = run_receding_section(small, tmp_path, cfg)
     ctx = section_context(study, nominal, tmp_path / "replay")
-    r = replay(ctx, cfg, "receding_scp", "bang_bang", 2)
-    want = batch_row(samples, "receding_scp", "bang_bang", 2)
-    for name in METRICS:
-        assert r.metrics[name] == want[name], name
+    for strategy in variants:  # each variant replays as itself (WARC's flight is another)
+        r = replay(ctx, cfg, strategy, "bang_bang", 2)
+        want = batch_row(samples, strategy, "bang_bang", 2)
+        for name in METRICS:
+            assert r.metrics[name] == want[name], (strategy, name)
+    plain, warc = (batch_row(samples, s, "bang_bang", 2) for s in variants[::2])
+    assert plain["fuel"] != warc["fuel"]

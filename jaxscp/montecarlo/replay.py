@@ -33,6 +33,7 @@ from jaxscp.montecarlo.section import (
     named_key,
     sample_batch,
 )
+from jaxscp.scp import HalfSpace
 
 ADVERSARIAL = "adversarial"
 
@@ -169,6 +170,12 @@ def _receding(ctx, cfg, strategy, wind_class, sample) -> Replay:
     scenario = ctx.study.scenario
     n = cfg.receding_samples
     _check(sample, n, strategy)
+    if cfg.receding_backend != "cvxpy":
+        raise ConfigError(
+            f"strategy: {strategy} was flown by the {cfg.receding_backend!r} backend; "
+            "replay re-flies receding samples through cvxpy only"
+        )
+    wall = HalfSpace(normal=cfg.receding_wall_normal, offset=cfg.receding_wall_offset)
     winds = section_winds(cfg, scenario, wind_class, n)
     start = sample // receding.TASK_SAMPLES * receding.TASK_SAMPLES
     task = receding.RecedingTask(
@@ -178,6 +185,7 @@ def _receding(ctx, cfg, strategy, wind_class, sample) -> Replay:
         winds=winds[start : start + receding.TASK_SAMPLES],
         n_substeps=cfg.n_substeps,
         keep_paths=sample - start + 1,
+        **receding.variant(strategy, wall),
     )
     result = receding.fly_task(task)  # the task that flew it, in this process
     return Replay(
