@@ -151,7 +151,7 @@ def _exactness_rows(
     """Rows of the evaluator's throughput with continuous-time clearance against sampled, and
     with `every` the rate, host share and largest correction of exactness "all"."""
     modes = ("sampled", "verdicts", "all") if every else ("sampled", "verdicts")
-    repeats = 5 if every else 2
+    repeats = 5  # best of 5 interleaved passes per mode: the ratio is what is compared
     rates, clear, counts = _evaluate_rates(plant, ref, policy, wind, chunk, repeats, modes)
     base = rates["sampled"]
     name = f"lqr_evaluate_per_s_{tag}"

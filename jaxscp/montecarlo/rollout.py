@@ -983,6 +983,7 @@ def fly_samples(
             pieces = [np.arange(pad_to)]
         for idx in pieces:
             wind, eta0 = batch(start + idx)
+            drawn = (wind, eta0)  # the flagged rows are read from these, not the shards
             key = _kernel_key(plant, flights, wind, eta0, exactness)
             if key not in _COMPILED:  # XLA compiles the kernels on the first chunk
                 describe(f"{label} (compiling)")
@@ -996,12 +997,12 @@ def fly_samples(
                 name: fly_chunk(plant, ref, policy, wind, eta0, with_ratio)
                 for name, (ref, policy, with_ratio) in flights.items()
             }
-            yield idx, key, wind, eta0, out
+            yield idx, key, drawn, out
 
     stream = dispatched()
     item = next(stream, None)
     while item is not None:
-        idx, key, wind, eta0, out = item
+        idx, key, drawn, out = item
         item = next(stream, None)  # the next chunk's kernels run meanwhile
         valid = np.asarray(idx) < n
         for name, flown in out.items():
@@ -1018,7 +1019,7 @@ def fly_samples(
                 flagged = valid & (((lower < 0) & (clear >= 0)) | (lower < running_min[name]))
             rows = np.nonzero(flagged)[0]
             if len(rows):
-                w, e = _take(wind, eta0, rows)
+                w, e = _take(*drawn, rows)
                 pending[name].append(
                     (start + np.asarray(idx)[rows], w, e, lower[rows], clear[rows])
                 )
