@@ -815,14 +815,14 @@ def test_warnings_outside_a_run_are_one_line_each(caplog):
 # check, --help, --version.
 
 
-def test_check_accepts_every_shipped_study(capsys, monkeypatch, tmp_path):
+def test_check_accepts_every_shipped_study(capsys, monkeypatch):
     import jaxscp.study
 
     def no_work(*args, **kwargs):
         raise AssertionError("check started work")
 
     monkeypatch.setattr(jaxscp.study, "ScpEngine", no_work)
-    monkeypatch.chdir(tmp_path)
+    monkeypatch.chdir(ROOT)  # as the README runs them: rare_events reads results/montecarlo
     assert main(["check", *map(str, STUDIES)]) == 0
     out = capsys.readouterr()
     expected = []
