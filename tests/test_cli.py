@@ -821,8 +821,13 @@ def test_check_accepts_every_shipped_study(capsys, monkeypatch):
     def no_work(*args, **kwargs):
         raise AssertionError("check started work")
 
+    def written() -> set:  # the project's files and results (hidden caches aside)
+        top = [p for p in ROOT.iterdir() if not p.name.startswith(".")]
+        return {(p, p.stat().st_mtime_ns) for p in [*top, *(ROOT / "results").rglob("*")]}
+
     monkeypatch.setattr(jaxscp.study, "ScpEngine", no_work)
     monkeypatch.chdir(ROOT)  # as the README runs them: rare_events reads results/montecarlo
+    before = written()
     assert main(["check", *map(str, STUDIES)]) == 0
     out = capsys.readouterr()
     expected = []
@@ -831,7 +836,7 @@ def test_check_accepts_every_shipped_study(capsys, monkeypatch):
         expected.append(f"ok: {path.stem} ({path}; sections: {sections})")
     assert out.out.splitlines() == expected
     assert out.err == ""
-    assert list(tmp_path.iterdir()) == []  # nothing written
+    assert written() == before  # nothing written
 
 
 def test_check_rejects_a_malformed_study(tmp_path, capsys):
