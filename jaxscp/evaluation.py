@@ -93,17 +93,11 @@ class _Setup:
         """`batch(indices)` -> (winds, eta0 = 0): sample i from fold_in(class key, i)."""
         import jax.numpy as jnp
 
-        from jaxscp.montecarlo.section import named_key
-        from jaxscp.wind import sample_wind
+        from jaxscp.montecarlo.section import wind_batch
 
-        dtype = jnp.float64 if self.x64 else jnp.float32
-        key = named_key(self.seed, "wind", wind_class)
-
-        def batch(idx):
-            winds = sample_wind(key, jnp.asarray(idx), wind_class, self.spec, dtype)
-            return winds, jnp.zeros((len(idx), 6), dtype)
-
-        return batch
+        return wind_batch(
+            self.seed, wind_class, self.spec, jnp.float64 if self.x64 else jnp.float32
+        )
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

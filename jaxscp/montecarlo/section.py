@@ -586,8 +586,13 @@ def linear_flights(
 
 def sample_batch(cfg: MonteCarloConfig, scenario: Scenario, wind_class: str) -> Callable:
     """`batch(indices)` -> (wind, eta0 = 0) of a wind class's samples."""
-    dtype = cfg.array_dtype
-    spec, key = cfg.wind_spec(scenario), class_key(cfg, wind_class)
+    return wind_batch(cfg.seed, wind_class, cfg.wind_spec(scenario), cfg.array_dtype)
+
+
+def wind_batch(seed: int, wind_class: str, spec: WindSpec, dtype: Any) -> Callable:
+    """`batch(indices)` -> (wind, eta0 = 0): sample i of the class from fold_in(its key, i),
+    the key `named_key(seed, "wind", wind_class)`."""
+    key = named_key(seed, "wind", wind_class)
 
     def batch(idx):
         wind = sample_wind(key, jnp.asarray(idx), wind_class, spec, dtype)
