@@ -2,6 +2,7 @@
 (-m slow) a small run whose brute force and importance sampling agree."""
 
 import math
+import re
 from pathlib import Path
 
 import pandas as pd
@@ -21,16 +22,53 @@ ROOT = Path(__file__).parent.parent
         ({"strategy": "funnel"}, "rare_events.strategy"),
         ({"strategy": "nope"}, "rare_events.strategy"),
         ({"wind_classes": ["gusty"]}, "rare_events.wind_classes"),
-        ({"funnel_wind_classes": ["constant", "constant"]}, "rare_events.funnel_wind_classes"),
+        ({"defensive": 1.0}, "rare_events.defensive"),
+        ({"patience": -1}, "rare_events.patience"),
+        (
+            {"is_only": [{"strategy": "lqr", "wind_classes": ["constant"]}]},
+            "rare_events.is_only[0].strategy",
+        ),
+        (
+            {"is_only": [{"strategy": "funnel", "wind_classes": ["constant"]}]},
+            "rare_events.is_only[0].strategy",  # no funnel_file
+        ),
+        (
+            {
+                "is_only": [
+                    {
+                        "strategy": "tracking_scp_margin",
+                        "wind_classes": ["constant"],
+                        "events": ["escape"],
+                    }
+                ]
+            },
+            "rare_events.is_only[0].events",
+        ),
+        (
+            {"is_only": [{"strategy": "tracking_scp", "wind_classes": ["constant", "constant"]}]},
+            "rare_events.is_only[0].wind_classes",
+        ),
+        (
+            {"is_only": [{"strategy": "tracking_scp", "wind_classes": ["x"], "defensive": 0}]},
+            "rare_events.is_only[0].wind_classes",
+        ),
+        (
+            {
+                "is_only": [
+                    {"strategy": "tracking_scp", "wind_classes": ["bang_bang"], "defensive": 0}
+                ]
+            },
+            "rare_events.is_only[0].defensive",
+        ),
         ({"elite_fraction": 1.0}, "rare_events.elite_fraction"),
         ({"population": 5}, "rare_events.population"),
         ({"brute_force_samples": 0}, "rare_events.brute_force_samples"),
         ({"nominal_margin": -1.0}, "rare_events.nominal_margin"),
-        ({"funnel_stages": 0}, "rare_events.funnel_stages"),
+        ({"stages": 0}, "rare_events.stages"),
     ],
 )
 def test_bad_config_names_the_field(table, field):
-    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+    with pytest.raises(ConfigError, match=re.escape(field)):
         from_mapping(rare_events.RareEventsConfig, table, "rare_events")
 
 
@@ -38,6 +76,9 @@ def test_the_shipped_study_loads():
     study = load_study(ROOT / "studies" / "rare_events.toml")
     cfg = study.sections["rare_events"]
     assert cfg.brute_force_samples == 10_000_000 and cfg.strategy == "lqr"
+    cases = {case.strategy: case for case in cfg.is_only}
+    assert set(cases) == {"funnel", "tracking_scp_margin"}
+    assert cases["funnel"].events == ("collision", "escape")
 
 
 def test_validation_row_arithmetic():

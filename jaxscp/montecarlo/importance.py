@@ -49,7 +49,9 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.stats
 
+from jaxscp.config import Scenario
 from jaxscp.montecarlo import rollout, stats, stream
+from jaxscp.montecarlo.tracking import TrackingPlan, sample_metrics
 from jaxscp.wind import WindSpec, n_variates, wind_from_uniforms
 
 log = logging.getLogger("jaxscp")
@@ -73,6 +75,10 @@ class Estimate:
     levels: tuple[float, ...]  # the score level of each stage
     level_bound: float  # CLT upper end for P(score <= the last level), an event containing F
     level_effective_samples: float  # (sum Y)^2 / sum Y^2 of that event's terms
+    defensive: float = 0.0  # share of the nominal density in the final samples' mixture
+    mixture_bound: float = math.inf  # exact one-sided 95 % bound (`mixture_bound`)
+    stalled: bool = False  # the search stopped because its level stopped falling
+    worst_score: float = math.nan  # lowest score(u, False) among the search's samples
 
     @property
     def relative_error(self) -> float:
@@ -142,6 +148,45 @@ class Failure:
         return np.concatenate(parts)
 
 
+@dataclasses.dataclass(frozen=True)
+class TrackingFailure:
+    """A batched tracking strategy's collision score on the winds of variates on the unit cube:
+    the min path clearance at the sub-step ends (`montecarlo.tracking.sample_metrics`), the
+    verdict the Monte Carlo table's tracking rows use (search and final alike). Flown in
+    batches of `batch` samples, the last padded, so one closed loop is compiled."""
+
+    scenario: Scenario
+    plan: TrackingPlan
+    wind_class: str
+    spec: WindSpec
+    batch: int = 1000
+    event: str = "collision"
+
+    def __post_init__(self) -> None:
+        if self.event != "collision":
+            raise ValueError(
+                f"a tracking strategy has only the collision event, not {self.event!r}"
+            )
+
+    @property
+    def dimension(self) -> int:
+        return n_variates(self.wind_class, self.spec)
+
+    def _fly(self, u: np.ndarray) -> np.ndarray:
+        n = len(u)
+        padded = np.concatenate([u, np.broadcast_to(u[-1:], (self.batch - n, u.shape[1]))])
+        wind = wind_from_uniforms(jnp.asarray(padded), self.wind_class, self.spec)
+        m = sample_metrics(self.scenario, self.plan.fly(wind))
+        return np.asarray(m["min_clearance_path"], float)[:n]
+
+    def score(self, u: np.ndarray, exact: bool = False) -> np.ndarray:
+        """Scores (n,) of variates u (n, dimension): the sampled min path clearance, below 0
+        on collision (`exact` is accepted for `estimate` and changes nothing)."""
+        u = np.asarray(u)
+        step = self.batch
+        return np.concatenate([self._fly(u[s : s + step]) for s in range(0, len(u), step)])
+
+
 # Bin edges of every coordinate's density: geometric towards both ends of [0, 1), so that a
 # coordinate's proposal can magnify a tail of nominal mass down to 1e-5.
 EDGES = (0.0, 1e-5, 1e-4, 1e-3, 1e-2, 0.1, 0.25, 0.5, 0.75, 0.9, 0.99, 0.999, 0.9999, 0.99999, 1.0)
@@ -163,10 +208,23 @@ class Proposal:
         return Proposal(probs=jnp.asarray(np.tile(width, (dimension, 1))), edges=edges)
 
 
+def log_density(proposal: Proposal, u: jax.Array) -> jax.Array:
+    """log q(u) (n,) of points u (n, D) of the cube under the proposal (q = 1 nominal)."""
+    edges = jnp.asarray(proposal.edges)
+    B = len(proposal.edges) - 1
+    bins = jnp.clip(jnp.searchsorted(edges, u, side="right") - 1, 0, B - 1)
+    logp = jnp.log(proposal.probs)  # (D, B)
+    logq = jnp.take_along_axis(logp[None], bins[..., None], axis=2)[..., 0]
+    return jnp.sum(logq - jnp.log(jnp.diff(edges))[bins], axis=1)
+
+
 @partial(jax.jit, static_argnames=("n",))
-def draw(proposal: Proposal, key: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
-    """n samples u (n, D) of the proposal and their log likelihood ratio log w (n,) (nominal
-    density 1 over the proposal's)."""
+def draw(
+    proposal: Proposal, key: jax.Array, n: int, defensive: float | jax.Array = 0.0
+) -> tuple[jax.Array, jax.Array]:
+    """n samples u (n, D) of the defensive mixture a + (1 - a) q (a = `defensive`, the nominal
+    density 1 on the cube, q the proposal) and their log likelihood ratio log w (n,): w = 1 /
+    (a + (1 - a) q(u)) <= 1 / a. With a = 0, samples of q alone and w = 1 / q(u)."""
     D = proposal.probs.shape[0]
     edges = jnp.asarray(proposal.edges)
     low, width = edges[:-1], jnp.diff(edges)
@@ -176,7 +234,14 @@ def draw(proposal: Proposal, key: jax.Array, n: int) -> tuple[jax.Array, jax.Arr
     u = low[bins] + jax.random.uniform(ku, (n, D)) * width[bins]
     u = jnp.minimum(u, 1.0 - 2.0**-53)  # below 1 after rounding
     logq = jnp.take_along_axis(logp[None], bins[..., None], axis=2)[..., 0] - jnp.log(width[bins])
-    return u, -jnp.sum(logq, axis=1)
+    logq = jnp.sum(logq, axis=1)
+    a = jnp.asarray(defensive, u.dtype)
+    kc, kn = jax.random.split(jax.random.fold_in(key, 2))
+    nominal = jax.random.uniform(kc, (n,)) < a
+    u = jnp.where(nominal[:, None], jax.random.uniform(kn, (n, D), u.dtype), u)
+    logq = jnp.where(nominal, log_density(proposal, u), logq)
+    log_mix = jnp.where(a > 0, jnp.logaddexp(jnp.log(a), jnp.log1p(-a) + logq), logq)
+    return u, -log_mix
 
 
 def refit(
@@ -200,6 +265,18 @@ def refit(
     return Proposal(probs=jnp.asarray(p), edges=proposal.edges)
 
 
+@dataclasses.dataclass(frozen=True)
+class Search:
+    """A cross-entropy search's outcome."""
+
+    proposal: Proposal
+    levels: tuple[float, ...]  # the score level of each stage
+    samples: int  # samples spent
+    stalled: bool  # stopped because the level stopped falling (not at 0, not out of stages)
+    worst_score: float  # lowest score among the search's samples
+    worst_u: np.ndarray  # (D,), the variates of that sample
+
+
 def cross_entropy(
     score: Callable[[np.ndarray], np.ndarray],
     dimension: int,
@@ -210,17 +287,26 @@ def cross_entropy(
     smoothing: float = 0.7,
     floor: float = 0.05,
     spread: float = 0.005,
-) -> tuple[Proposal, tuple[float, ...], int]:
-    """The proposal for P(score < 0), the level of each stage and the samples spent. Stage t
-    draws from fold_in(key, t)."""
+    patience: int = 0,
+    progress: float = 0.01,
+) -> Search:
+    """The proposal for P(score < 0) and the search's record. Stage t draws from fold_in(key,
+    t). It stops at level 0, after `stages`, or (patience > 0) once `patience` stages in a row
+    have not brought the level below (1 - progress) times the lowest level before them: the
+    score has stopped improving towards failure (a worst case the strategy holds, or an atom
+    of the class, e.g. winds on the bound)."""
     if not 0 < elite_fraction < 1:
         raise ValueError(f"elite_fraction must lie in (0, 1), got {elite_fraction}")
     proposal = Proposal.nominal(dimension)
     levels: list[float] = []
+    best, idle, stalled = math.inf, 0, False
+    worst_score, worst_u = math.inf, np.full(dimension, np.nan)
     for t in range(stages):
         u, logw = draw(proposal, jax.random.fold_in(key, t), population)
         u, logw = np.asarray(u), np.asarray(logw)
         s = score(u)
+        if float(np.min(s)) < worst_score:
+            worst_score, worst_u = float(np.min(s)), u[int(np.argmin(s))]
         level = max(float(np.quantile(s, elite_fraction)), 0.0)
         levels.append(level)
         elite = s <= level
@@ -229,7 +315,25 @@ def cross_entropy(
         log.debug("cross-entropy stage %d: level %.4g, %d elite", t, level, int(elite.sum()))
         if level <= 0.0:
             break
-    return proposal, tuple(levels), population * len(levels)
+        idle = idle + 1 if level > (1 - progress) * best else 0
+        best = min(best, level)
+        if patience and idle >= patience:
+            stalled = True
+            break
+    return Search(proposal, tuple(levels), population * len(levels), stalled, worst_score, worst_u)
+
+
+def mixture_bound(failures: int, samples: int, defensive: float, confidence: float = 0.95) -> float:
+    """A one-sided upper confidence bound on P(F) from `failures` among `samples` i.i.d. draws
+    of a defensive mixture a + (1 - a) q (a = `defensive` > 0): the likelihood ratio is at most
+    1 / a everywhere, so P(F) = E_mix[1_F w] <= P_mix(F) / a, and the one-sided
+    Clopper-Pearson bound on P_mix(F) holds exactly (no asymptotics), whatever q is and
+    whether or not the search found F. inf for a = 0."""
+    if not 0 <= defensive <= 1:
+        raise ValueError(f"defensive must lie in [0, 1], got {defensive}")
+    if defensive == 0:
+        return math.inf
+    return min(1.0, stats.clopper_pearson_upper(failures, samples, confidence) / defensive)
 
 
 def estimate(
@@ -244,13 +348,17 @@ def estimate(
     smoothing: float = 0.7,
     floor: float = 0.05,
     spread: float = 0.005,
+    defensive: float = 0.0,
+    patience: int = 0,
 ) -> Estimate:
     """P(score(u) < 0), u uniform on [0, 1)^dimension, by cross-entropy importance sampling:
     the search on keys folded from fold_in(key, 0) with score(u, False), the estimate on
-    `samples` draws from fold_in(key, 1) with score(u, True) (`Failure.score`). When the
-    search stops above level 0, `level_bound` is the CLT upper end for P(score <= level),
-    which contains the failure set when score(u, True) lies below the true score."""
-    proposal, levels, spent = cross_entropy(
+    `samples` draws from fold_in(key, 1) with score(u, True) (`Failure.score`) of the
+    defensive mixture with share `defensive` of the nominal density. When the search stops
+    above level 0, `level_bound` is the CLT upper end for P(score <= level), which contains
+    the failure set when score(u, True) lies below the true score; `mixture_bound` is the
+    exact one-sided bound of `mixture_bound` (inf without a defensive share)."""
+    search = cross_entropy(
         lambda u: score(u, False),
         dimension,
         jax.random.fold_in(key, 0),
@@ -260,20 +368,22 @@ def estimate(
         smoothing,
         floor,
         spread,
+        patience,
     )
-    level = levels[-1]
+    level = search.levels[-1]
     if level > 0:
         log.info(
-            "importance: the cross-entropy search stopped at level %.4g > 0 after %d stages",
+            "importance: the cross-entropy search stopped at level %.4g > 0 after %d stages%s",
             level,
-            len(levels),
+            len(search.levels),
+            " (stalled)" if search.stalled else "",
         )
     final = jax.random.fold_in(key, 1)
     y, below = np.empty(samples), np.empty(samples)
     hits = 0
     for start in range(0, samples, chunk):
         n = min(chunk, samples - start)
-        u, logw = draw(proposal, jax.random.fold_in(final, start), n)
+        u, logw = draw(search.proposal, jax.random.fold_in(final, start), n, defensive)
         s = score(np.asarray(u), True)
         w = np.exp(np.asarray(logw))
         y[start : start + n] = np.where(s < 0, w, 0.0)
@@ -289,11 +399,15 @@ def estimate(
         samples=samples,
         failures=hits,
         effective_failures=ess,
-        search_samples=spent,
-        stages=len(levels),
-        levels=levels,
+        search_samples=search.samples,
+        stages=len(search.levels),
+        levels=search.levels,
         level_bound=clt_interval(below)[3] if level > 0 else high,
         level_effective_samples=_effective(below) if level > 0 else ess,
+        defensive=defensive,
+        mixture_bound=mixture_bound(hits, samples, defensive),
+        stalled=search.stalled,
+        worst_score=search.worst_score,
     )
 
 

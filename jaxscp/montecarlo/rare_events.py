@@ -11,11 +11,20 @@ interval, and the variance-reduction factor (brute-force samples needed for the 
 estimate's relative error, over its final samples and over all its samples, search included).
 The brute-force summary (the Monte Carlo summary's columns) goes to summary.csv.
 
-With a `funnel_file`, the funnel's feedback also flies about its own nominal through every
-class of `funnel_wind_classes`, its collision probability estimated by importance sampling
-alone (is_only.csv): where no sample fails the estimate is 0 with no interval, and
-`is_level_bound` bounds the probability from above by that of the lowest clearance level the
-search reached (`importance.estimate`).
+The strategies that never failed in the Monte Carlo table (`is_only`, a list of cases: the
+certified funnel's feedback with a `funnel_file`, the batched tracking strategies) get importance
+sampling alone, per wind class and event (is_only.csv): `collision`, and for the funnel
+`escape` (the state leaves the certified ellipsoid at a node after the start; score
+1 + ESCAPE_TOL - max_k c_k eta_k' Q_k^-1 eta_k, the certificate's margin). The search stops
+when its level stops falling (`patience`): a worst case the strategy holds. The final samples
+come from a defensive mixture with share `defensive` of the nominal density, so every
+likelihood ratio is at most 1 / defensive. Each row gives the estimate (0 without a failure),
+the worst score the search found, and two upper bounds (`importance`): the exact one-sided
+95 % bound Clopper-Pearson(k, n) / defensive, valid whatever the search did, and the
+asymptotic CLT bound on P(score <= the search's last level), an event containing the failure
+set (NaN where that event's effective sample size is below `MIN_EFFECTIVE`). A funnel row
+says whether the certificate covers the class (`certificate_covers`): there an escape is
+impossible by the certificate, whatever sampling says.
 """
 
 from __future__ import annotations
@@ -36,7 +45,8 @@ import pandas as pd
 from jaxscp.config import ConfigError, Scenario, axis_indices, check_wind_axes
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import importance, rollout, stats, stream
-from jaxscp.montecarlo.section import named_key
+from jaxscp.montecarlo.section import certificate_covers, named_key
+from jaxscp.montecarlo.tracking import TRACKING_STRATEGIES, make_plans
 from jaxscp.wind import WIND_CLASSES, WindSpec, sample_wind
 
 log = logging.getLogger("jaxscp")
@@ -70,6 +80,54 @@ VALIDATION_COLUMNS = (
 )
 
 
+def _check_classes(classes: tuple[str, ...], field: str) -> None:
+    for c in classes:
+        if c not in WIND_CLASSES:
+            raise ConfigError(
+                f"{field}: unknown wind class {c!r} (known: {', '.join(WIND_CLASSES)})"
+            )
+    if len(set(classes)) != len(classes):
+        raise ConfigError(f"{field}: names must be unique")
+
+
+IS_ONLY_STRATEGIES = ("funnel", *TRACKING_STRATEGIES)
+
+
+@dataclass(frozen=True, kw_only=True)
+class IsOnlyCase:
+    """A strategy too safe for brute force: importance sampling alone, per class and event."""
+
+    strategy: str  # "funnel" (the funnel_file's feedback) or a batched tracking strategy
+    wind_classes: tuple[str, ...]
+    events: tuple[str, ...] = ("collision",)  # importance.EVENTS; "escape" for the funnel only
+    samples: int = 10000  # final samples per class and event
+    population: int = 10000  # cross-entropy samples per stage (tracking: its batch too)
+    stages: int = 20  # at most this many cross-entropy stages
+    defensive: float = 0.5  # share of the nominal density in the final samples' mixture
+
+    def __post_init__(self) -> None:
+        if self.strategy not in IS_ONLY_STRATEGIES:
+            known = ", ".join(IS_ONLY_STRATEGIES)
+            raise ConfigError(f"strategy: unknown {self.strategy!r} (known: {known})")
+        if not self.wind_classes:
+            raise ConfigError("wind_classes: must name at least one class")
+        _check_classes(self.wind_classes, "wind_classes")
+        if not self.events or len(set(self.events)) != len(self.events):
+            raise ConfigError("events: must name at least one event, each once")
+        for e in self.events:
+            if e not in importance.EVENTS:
+                raise ConfigError(f"events: unknown {e!r} (known: {', '.join(importance.EVENTS)})")
+            if e == "escape" and self.strategy != "funnel":
+                raise ConfigError("events: 'escape' needs a funnel (strategy 'funnel')")
+        for name in ("samples", "stages"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.population < 10:
+            raise ConfigError(f"population: must be >= 10, got {self.population}")
+        if not 0 < self.defensive < 1:
+            raise ConfigError(f"defensive: must lie in (0, 1), got {self.defensive}")
+
+
 @dataclass(frozen=True, kw_only=True)
 class RareEventsConfig:
     """A rare-collision case: brute force and importance sampling on the same probability."""
@@ -88,9 +146,12 @@ class RareEventsConfig:
     population: int = 10000  # cross-entropy samples per stage
     elite_fraction: float = 0.1  # cross-entropy elite share per stage
     stages: int = 20  # at most this many cross-entropy stages
-    funnel_file: str | None = None  # funnel.npz: also IS estimates of the funnel's collisions
-    funnel_wind_classes: tuple[str, ...] = ()  # the funnel rows' classes (empty: wind_classes)
-    funnel_stages: int = 8  # at most this many cross-entropy stages for the funnel
+    defensive: float = 0.1  # share of the nominal density in the final samples' mixture
+    patience: int = 3  # the search stops after this many stages without progress (0: never)
+    funnel_file: str | None = None  # funnel.npz: the funnel strategy of the is_only cases
+    tracking_horizon: int = 2  # intervals per tracking subproblem (as [montecarlo])
+    tracking_margin: float = 1.0  # m, added to every radius by tracking_scp_margin
+    is_only: tuple[IsOnlyCase, ...] = ()  # importance sampling alone (is_only.csv)
 
     def __post_init__(self) -> None:
         for name in ("n_substeps", "brute_force_samples", "chunk_size", "is_samples"):
@@ -98,9 +159,19 @@ class RareEventsConfig:
                 raise ConfigError(f"rare_events.{name}: must be >= 1, got {getattr(self, name)}")
         if self.population < 10:
             raise ConfigError(f"rare_events.population: must be >= 10, got {self.population}")
-        for name in ("stages", "funnel_stages"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"rare_events.{name}: must be >= 1, got {getattr(self, name)}")
+        if self.stages < 1:
+            raise ConfigError(f"rare_events.stages: must be >= 1, got {self.stages}")
+        if self.patience < 0:
+            raise ConfigError(f"rare_events.patience: must be >= 0, got {self.patience}")
+        if not 0 <= self.defensive < 1:
+            raise ConfigError(f"rare_events.defensive: must lie in [0, 1), got {self.defensive}")
+        if not self.tracking_horizon >= 1:
+            raise ConfigError("rare_events.tracking_horizon: must be >= 1")
+        if not 0 <= self.tracking_margin < math.inf:
+            raise ConfigError("rare_events.tracking_margin: must be finite and >= 0")
+        for i, case in enumerate(self.is_only):
+            if case.strategy == "funnel" and self.funnel_file is None:
+                raise ConfigError(f"rare_events.is_only[{i}].strategy: 'funnel' needs funnel_file")
         if not 0 < self.elite_fraction < 1:
             raise ConfigError("rare_events.elite_fraction: must lie in (0, 1)")
         if self.strategy not in rollout.POLICIES or self.strategy == "funnel":
@@ -108,16 +179,7 @@ class RareEventsConfig:
             raise ConfigError(f"rare_events.strategy: unknown {self.strategy!r} (known: {known})")
         if not self.wind_classes:
             raise ConfigError("rare_events.wind_classes: must name at least one class")
-        for name in ("wind_classes", "funnel_wind_classes"):
-            classes = getattr(self, name)
-            for c in classes:
-                if c not in WIND_CLASSES:
-                    raise ConfigError(
-                        f"rare_events.{name}: unknown wind class {c!r} "
-                        f"(known: {', '.join(WIND_CLASSES)})"
-                    )
-            if len(set(classes)) != len(classes):
-                raise ConfigError(f"rare_events.{name}: names must be unique")
+        _check_classes(self.wind_classes, "rare_events.wind_classes")
         check_wind_axes(self.wind_axes)
         if not 0 <= self.extreme_fraction <= 1:
             raise ConfigError("rare_events.extreme_fraction: must lie in [0, 1]")
@@ -146,6 +208,12 @@ def validate(cfg: RareEventsConfig, scenario: Scenario) -> None:
         raise ConfigError("rare_events: needs jax_enable_x64 (float64, set by the CLI)")
     if cfg.funnel_file is not None:
         rollout.load_funnel(Path(cfg.funnel_file), scenario, "rare_events.funnel_file")
+    tracking = any(case.strategy in TRACKING_STRATEGIES for case in cfg.is_only)
+    if tracking and not cfg.tracking_horizon <= scenario.n_intervals:
+        raise ConfigError(
+            f"rare_events.tracking_horizon: must be <= the scenario's {scenario.n_intervals} "
+            f"intervals, got {cfg.tracking_horizon}"
+        )
 
 
 def _margin_nominal(ctx, cfg: RareEventsConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -207,7 +275,8 @@ def _validation_row(cfg, wind_class, k, n, est, bf_s, is_s) -> dict[str, Any]:
 MIN_EFFECTIVE = 100.0
 
 
-def _estimate(cfg, failure: importance.Failure, key, stages: int) -> importance.Estimate:
+def _estimate(cfg, failure, key) -> importance.Estimate:
+    """The validation's estimate: the study's population, stages and defensive share."""
     return importance.estimate(
         failure.score,
         failure.dimension,
@@ -215,9 +284,141 @@ def _estimate(cfg, failure: importance.Failure, key, stages: int) -> importance.
         cfg.is_samples,
         cfg.population,
         cfg.elite_fraction,
-        stages,
+        cfg.stages,
         cfg.chunk_size,
+        defensive=cfg.defensive,
+        patience=cfg.patience,
     )
+
+
+IS_ONLY_COLUMNS = (
+    "strategy",
+    "wind_class",
+    "event",
+    "w_max",
+    "certificate_covers",
+    "is_estimate",
+    "is_clt95_low",
+    "is_clt95_high",
+    "is_failures",
+    "is_effective_failures",
+    "is_samples",
+    "is_search_samples",
+    "is_stages",
+    "is_stalled",
+    "is_worst_score",
+    "is_last_level",
+    "is_level_effective_samples",
+    "is_level_bound",
+    "is_defensive",
+    "is_mixture_cp95_one_sided_high",
+    "is_s",
+)
+
+
+def _is_only_row(cfg, case, wind_class, event, covers, est, seconds) -> dict[str, Any]:
+    bound = est.level_bound
+    if est.level_effective_samples < MIN_EFFECTIVE:
+        log.warning(
+            "rare_events: %s, %s, %s: the level event's effective sample size is %.3g (< %g): "
+            "no level bound reported",
+            case.strategy,
+            wind_class,
+            event,
+            est.level_effective_samples,
+            MIN_EFFECTIVE,
+        )
+        bound = math.nan
+    return dict(
+        strategy=case.strategy,
+        wind_class=wind_class,
+        event=event,
+        w_max=cfg.w_max,
+        certificate_covers=covers,
+        is_estimate=est.probability,
+        is_clt95_low=est.ci95_low,
+        is_clt95_high=est.ci95_high,
+        is_failures=est.failures,
+        is_effective_failures=est.effective_failures,
+        is_samples=est.samples,
+        is_search_samples=est.search_samples,
+        is_stages=est.stages,
+        is_stalled=est.stalled,
+        is_worst_score=est.worst_score,
+        is_last_level=est.levels[-1],
+        is_level_effective_samples=est.level_effective_samples,
+        is_level_bound=bound,
+        is_defensive=est.defensive,
+        is_mixture_cp95_one_sided_high=est.mixture_bound,
+        is_s=seconds,
+    )
+
+
+def _is_only(ctx, cfg, plant, spec, source) -> list[dict[str, Any]]:
+    """The is_only cases' rows: one per case, wind class and event."""
+    scenario = ctx.study.scenario
+    funnel = source.funnel
+    rows = []
+    for case in cfg.is_only:
+        if case.strategy == "funnel":
+            ref = rollout.reference(scenario, funnel.x_nom, funnel.u_nom, funnel=funnel)
+            policy = rollout.POLICIES["funnel"](source, jnp.float64)
+        else:
+            plan = make_plans(
+                scenario,
+                ctx.study.scp,
+                ctx.nominal,
+                (case.strategy,),
+                cfg.tracking_horizon,
+                cfg.tracking_margin,
+                cfg.n_substeps,
+            )[case.strategy]
+        for wind_class in case.wind_classes:
+            for event in case.events:
+                if case.strategy == "funnel":
+                    failure = importance.Failure(plant, ref, policy, wind_class, spec, event)
+                    covers = certificate_covers(
+                        funnel, scenario.wind_channel, wind_class, cfg.w_max
+                    )
+                else:
+                    failure = importance.TrackingFailure(
+                        scenario, plan, wind_class, spec, case.population
+                    )
+                    covers = None
+                key = named_key(cfg.seed, "importance", case.strategy, wind_class, event)
+                t0 = time.perf_counter()
+                est = importance.estimate(
+                    failure.score,
+                    failure.dimension,
+                    key,
+                    case.samples,
+                    case.population,
+                    cfg.elite_fraction,
+                    case.stages,
+                    case.population,
+                    defensive=case.defensive,
+                    patience=cfg.patience,
+                )
+                seconds = time.perf_counter() - t0
+                rows.append(_is_only_row(cfg, case, wind_class, event, covers, est, seconds))
+                log.info(
+                    "rare_events: %s, %s, %s: importance %.3g (%d failures in %d + %d samples, "
+                    "%d stages%s), worst score %.4g, exact bound %.3g, level bound %.3g, %.3g s",
+                    case.strategy,
+                    wind_class,
+                    event,
+                    est.probability,
+                    est.failures,
+                    est.samples,
+                    est.search_samples,
+                    est.stages,
+                    ", stalled" if est.stalled else "",
+                    est.worst_score,
+                    est.mixture_bound,
+                    rows[-1]["is_level_bound"],
+                    seconds,
+                )
+    return rows
 
 
 def run(ctx, cfg: RareEventsConfig) -> dict[str, Any]:
@@ -244,7 +445,7 @@ def run(ctx, cfg: RareEventsConfig) -> dict[str, Any]:
     )
     ref = rollout.reference(scenario, x_nom, u_nom)
     policy = rollout.POLICIES[cfg.strategy](source, jnp.float64)
-    rows, summaries, is_only = [], [], []
+    rows, summaries = [], []
     streamed_rate = []
     for wind_class in cfg.wind_classes:
         key = named_key(cfg.seed, "wind", wind_class)  # the [montecarlo] section's winds
@@ -279,7 +480,7 @@ def run(ctx, cfg: RareEventsConfig) -> dict[str, Any]:
         t0 = time.perf_counter()
         failure = importance.Failure(plant, ref, policy, wind_class, spec)
         key = named_key(cfg.seed, "importance", cfg.strategy, wind_class)
-        est = _estimate(cfg, failure, key, cfg.stages)
+        est = _estimate(cfg, failure, key)
         is_s = time.perf_counter() - t0
         k, n = int(brute.summary.collisions), cfg.brute_force_samples
         row = _validation_row(cfg, wind_class, k, n, est, bf_s, is_s)
@@ -306,40 +507,7 @@ def run(ctx, cfg: RareEventsConfig) -> dict[str, Any]:
             row["variance_reduction"],
             row["variance_reduction_with_search"],
         )
-    if funnel is not None:
-        f_ref = rollout.reference(scenario, funnel.x_nom, funnel.u_nom)
-        f_policy = rollout.POLICIES["funnel"](source, jnp.float64)
-        for wind_class in cfg.funnel_wind_classes or cfg.wind_classes:
-            failure = importance.Failure(plant, f_ref, f_policy, wind_class, spec)
-            key = named_key(cfg.seed, "importance", "funnel", wind_class)
-            est = _estimate(cfg, failure, key, cfg.funnel_stages)
-            bound = est.level_bound
-            if est.level_effective_samples < MIN_EFFECTIVE:
-                log.warning(
-                    "rare_events: funnel, %s: the level event's effective sample size is %.3g "
-                    "(< %g): no bound reported",
-                    wind_class,
-                    est.level_effective_samples,
-                    MIN_EFFECTIVE,
-                )
-                bound = math.nan
-            is_only.append(
-                dict(
-                    strategy="funnel",
-                    wind_class=wind_class,
-                    w_max=cfg.w_max,
-                    is_estimate=est.probability,
-                    is_clt95_low=est.ci95_low,
-                    is_clt95_high=est.ci95_high,
-                    is_failures=est.failures,
-                    is_effective_failures=est.effective_failures,
-                    is_samples=est.samples,
-                    is_search_samples=est.search_samples,
-                    is_last_level=est.levels[-1],
-                    is_level_effective_samples=est.level_effective_samples,
-                    is_level_bound=bound,
-                )
-            )
+    is_only = _is_only(ctx, cfg, plant, spec, source)
     pd.DataFrame(rows, columns=list(VALIDATION_COLUMNS)).to_csv(
         ctx.out_dir / "validation.csv", index=False, float_format="%.6g"
     )
@@ -347,7 +515,9 @@ def run(ctx, cfg: RareEventsConfig) -> dict[str, Any]:
         ctx.out_dir / "summary.csv", index=False, float_format="%.6g"
     )
     if is_only:
-        pd.DataFrame(is_only).to_csv(ctx.out_dir / "is_only.csv", index=False, float_format="%.6g")
+        pd.DataFrame(is_only, columns=list(IS_ONLY_COLUMNS)).to_csv(
+            ctx.out_dir / "is_only.csv", index=False, float_format="%.6g"
+        )
     return {
         "nominal_margin_m": cfg.nominal_margin,
         "nominal_node_clearance_m": clear_nom,
@@ -356,4 +526,8 @@ def run(ctx, cfg: RareEventsConfig) -> dict[str, Any]:
         "interval_brute_force": "two-sided 95 % Clopper-Pearson",
         "interval_importance": "asymptotic 95 % CLT interval on the weighted mean (bounded "
         "likelihood ratios, final samples independent of the search)",
+        "bound_mixture": "exact one-sided 95 %: Clopper-Pearson upper bound of the failures "
+        "among the final samples, over the defensive share (likelihood ratio <= 1 / share)",
+        "bound_level": "asymptotic: CLT upper end of P(score <= the search's last level), an "
+        "event containing the failure set",
     }
