@@ -1,5 +1,5 @@
-"""Markdown tables of the result CSVs, and their refresh between markers in a document
-(`<!-- NAME -->` ... `<!-- /NAME -->`). Reads results only; never runs a study."""
+"""Markdown tables and paragraphs of the result CSVs, and their refresh between markers in a
+document (`<!-- NAME -->` ... `<!-- /NAME -->`). Reads results only; never runs a study."""
 
 from __future__ import annotations
 
@@ -133,6 +133,206 @@ def strategies_table(strategies: pd.DataFrame, thesis: dict[str, str] | None = N
     return _markdown(header, rows)
 
 
+# How the paragraphs name strategies and wind classes.
+STRATEGY_NAMES: dict[str, str] = {
+    "open_loop": "open loop",
+    "lqr": "LQR",
+    "funnel": "the funnel's feedback",
+    "tracking_scp": "tracking SCP",
+    "tracking_scp_margin": "tracking with margin",
+    "receding_scp": "receding SCP",
+    "receding_scp_halfspace": "receding SCP with the wall",
+    "receding_scp_warc": "WARC",
+}
+CLASS_NAMES: dict[str, str] = {"one_minus_cos": "1−cos"}
+
+# The pairs the comparisons paragraph reads (a, b), in this order, where comparisons.csv has them.
+COMPARISON_PAIRS: tuple[tuple[str, str], ...] = (
+    ("receding_scp_warc", "tracking_scp_margin"),
+    ("receding_scp_warc", "receding_scp"),
+    ("tracking_scp_margin", "tracking_scp"),
+    ("tracking_scp_margin", "funnel"),
+    ("tracking_scp", "lqr"),
+)
+LEVEL = 0.05  # family-wise level of the Holm-adjusted exact McNemar p-values
+
+
+def _strategy(name: str) -> str:
+    return STRATEGY_NAMES.get(name, name)
+
+
+def _classes(names: list[str], of: int = 0) -> str:
+    """The classes' names in a list; "every class" when they are all `of` classes."""
+    if of and len(names) == of:
+        return "every class"
+    shown = [CLASS_NAMES.get(c, c.replace("_", "-")) for c in names]
+    return shown[0] if len(shown) == 1 else ", ".join(shown[:-1]) + " and " + shown[-1]
+
+
+def _where(names: list[str], of: int) -> str:
+    """'in every class' or 'under X and Y wind'."""
+    return "in every class" if len(names) == of else f"under {_classes(names)} wind"
+
+
+def _p(p: float) -> str:
+    """A largest p-value as its bound."""
+    return "< 1e-300" if p < 1e-300 else f"≤ {p:.2g}"
+
+
+def _span(values: list[float], fmt: str) -> str:
+    low, high = min(values), max(values)
+    return (
+        format(low, fmt)
+        if format(low, fmt) == format(high, fmt)
+        else (f"{format(low, fmt)}–{format(high, fmt)}")
+    )
+
+
+def _oriented(frame: pd.DataFrame, a: str, b: str) -> pd.DataFrame:
+    """The rows of pair (a, b), flipped into that order where the CSV has (b, a)."""
+    rows = frame[(frame.strategy_a == a) & (frame.strategy_b == b)]
+    flipped = frame[(frame.strategy_a == b) & (frame.strategy_b == a)].copy()
+    if len(flipped):
+        swap = {"a_only": "b_only", "b_only": "a_only", "collisions_a": "collisions_b"}
+        swap["collisions_b"] = "collisions_a"
+        flipped = flipped.rename(columns=swap)
+        flipped["fuel_diff_mean"] = -flipped["fuel_diff_mean"]
+        low, high = -flipped["fuel_diff_ci95_high"], -flipped["fuel_diff_ci95_low"]
+        flipped["fuel_diff_ci95_low"], flipped["fuel_diff_ci95_high"] = low, high
+    return pd.concat([rows, flipped]) if len(flipped) else rows
+
+
+def _pair_sentence(rows: pd.DataFrame, a: str, b: str) -> str:
+    """One pair's reading over its wind classes: collisions (Holm-adjusted exact McNemar) and
+    the paired fuel difference a - b (95 % t intervals)."""
+    A, B = _strategy(a), _strategy(b)
+    records = rows.to_dict("records")
+    ns = [int(r["n"]) for r in records]
+    head = f"**{A} vs {B}** ({_span(ns, 'd')} paired flights per class, {len(records)} classes)"
+    parts = []
+    for who, mine, theirs in ((A, "a_only", "b_only"), (B, "b_only", "a_only")):
+        sig = [r for r in records if r["mcnemar_holm_p"] < LEVEL and r[mine] > r[theirs]]
+        if sig:
+            parts.append(
+                f"{who} collides more {_where([r['wind_class'] for r in sig], len(records))} "
+                f"({_span([r[mine] for r in sig], 'd')} flights where only it collides, against "
+                f"{_span([r[theirs] for r in sig], 'd')}; Holm-adjusted exact McNemar p "
+                f"{_p(max(r['mcnemar_holm_p'] for r in sig))})"
+            )
+    rest = [r for r in records if not r["mcnemar_holm_p"] < LEVEL]
+    if rest:
+        every = len(rest) == len(records)
+        lead = "no class shows a" if every else "the other classes show no"
+        where = (
+            f"summed over the {len(rest)} classes"
+            if every
+            else _where([r["wind_class"] for r in rest], len(records))
+        )
+        parts.append(
+            f"{lead} significant collision difference (Holm-adjusted p ≥ {LEVEL:g}; "
+            f"{sum(r['a_only'] for r in rest)} flights where only {A} collides against "
+            f"{sum(r['b_only'] for r in rest)} where only {B} does, {where})"
+        )
+    fuel = []
+    more = [r for r in records if r["fuel_diff_ci95_low"] > 0]
+    less = [r for r in records if r["fuel_diff_ci95_high"] < 0]
+    for group, word in ((more, "more"), (less, "less")):
+        if group:
+            where = (
+                "in every class"
+                if len(group) == len(records)
+                else (f"under {_classes([r['wind_class'] for r in group])} wind")
+            )
+            fuel.append(
+                f"{A} spends {_span([abs(r['fuel_diff_mean']) for r in group], '.1f')} N "
+                f"{word} fuel per flight than {B} {where}"
+            )
+    even = len(records) - len(more) - len(less)
+    if even:
+        fuel.append(f"the 95 % t interval of the difference contains 0 in {even} classes")
+    return f"{head}: " + "; ".join(parts) + ". Fuel: " + "; ".join(fuel) + "."
+
+
+def comparisons_paragraph(
+    comparisons: pd.DataFrame, pairs: tuple[tuple[str, str], ...] = COMPARISON_PAIRS
+) -> str:
+    """`comparisons.csv` read as one bullet per strategy pair of `pairs` that it holds."""
+    lines = []
+    for a, b in pairs:
+        rows = _oriented(comparisons, a, b)
+        if len(rows):
+            lines.append("- " + _pair_sentence(rows, a, b))
+    return "\n".join(lines)
+
+
+def _bound(value: object) -> str:
+    return MISSING if pd.isna(value) else f"≤ {value:.1e}"
+
+
+def is_only_table(rows: pd.DataFrame) -> str:
+    """`is_only.csv` (importance sampling alone) as a Markdown table."""
+    header = [
+        "strategy",
+        "wind class",
+        "event",
+        "certificate covers",
+        "failures / final samples (+ search)",
+        "estimate",
+        "exact bound (one-sided 95 %)",
+        "level bound (CLT)",
+        "worst score found",
+        "stages",
+    ]
+    body = []
+    for r in rows.to_dict("records"):
+        covers = r["certificate_covers"]
+        body.append(
+            [
+                _strategy(str(r["strategy"])),
+                str(r["wind_class"]),
+                str(r["event"]),
+                MISSING if pd.isna(covers) else ("yes" if str(covers) == "True" else "no"),
+                f"{int(r['is_failures'])} / {int(r['is_samples'])} "
+                f"(+ {int(r['is_search_samples'])})",
+                f"{r['is_estimate']:.2g}",
+                _bound(r["is_mixture_cp95_one_sided_high"]),
+                _bound(r["is_level_bound"]),
+                f"{r['is_worst_score']:.4g}",
+                f"{int(r['is_stages'])}{' (stalled)' if str(r['is_stalled']) == 'True' else ''}",
+            ]
+        )
+    return _markdown(header, body)
+
+
+def validation_table(rows: pd.DataFrame) -> str:
+    """`validation.csv` (brute force against importance sampling) as a Markdown table."""
+    header = ["strategy, class", "estimate", "samples", "probability", "95 % interval"]
+    body = []
+    for r in rows.to_dict("records"):
+        case = f"{_strategy(str(r['strategy']))}, {r['wind_class']}"
+        body.append(
+            [
+                case,
+                "brute force, streamed",
+                f"{int(r['bf_samples']):,} ({int(r['bf_collisions']):,} collisions)",
+                f"{r['bf_rate']:.3g}",
+                f"{r['bf_cp95_two_sided_low']:.3g} – {r['bf_cp95_two_sided_high']:.3g} "
+                "(two-sided Clopper–Pearson)",
+            ]
+        )
+        body.append(
+            [
+                case,
+                "importance sampling",
+                f"{int(r['is_samples']):,} final + {int(r['is_search_samples']):,} search",
+                f"{r['is_estimate']:.3g}",
+                f"{r['is_clt95_low']:.3g} – {r['is_clt95_high']:.3g} "
+                f"(CLT; {r['is_effective_failures']:,.0f} effective failures)",
+            ]
+        )
+    return _markdown(header, body)
+
+
 # marker -> (CSV under the results root, table maker)
 TABLES: dict[str, tuple[str, Callable[[pd.DataFrame], str]]] = {
     "STRATEGY_TABLE": (
@@ -144,6 +344,9 @@ TABLES: dict[str, tuple[str, Callable[[pd.DataFrame], str]]] = {
     "MC_TABLE": ("montecarlo/summary.csv", montecarlo_table),
     "BENCH_TABLE": ("bench/bench.csv", bench_table),
     "LATENCY_TABLE": ("bench/latency.csv", bench_table),
+    "COMPARISONS": ("montecarlo/comparisons.csv", comparisons_paragraph),
+    "RARE_VALIDATION_TABLE": ("rare_events/validation.csv", validation_table),
+    "RARE_IS_ONLY_TABLE": ("rare_events/is_only.csv", is_only_table),
 }
 
 
