@@ -14,7 +14,8 @@ __version__ = "0.1.0"
 # public name -> the module that defines it
 _EXPORTS = {
     "Scenario": "jaxscp.config",
-    "Sphere": "jaxscp.config",
+    "Sphere": "jaxscp.obstacles",
+    "Cylinder": "jaxscp.obstacles",
     "ScpConfig": "jaxscp.config",
     "WindConfig": "jaxscp.config",
     "ConfigError": "jaxscp.config",
@@ -43,7 +44,6 @@ if TYPE_CHECKING:
     from jaxscp.config import ConfigError as ConfigError
     from jaxscp.config import Scenario as Scenario
     from jaxscp.config import ScpConfig as ScpConfig
-    from jaxscp.config import Sphere as Sphere
     from jaxscp.config import WindConfig as WindConfig
     from jaxscp.config import preset as preset
     from jaxscp.control import Affine as Affine
@@ -54,6 +54,8 @@ if TYPE_CHECKING:
     from jaxscp.evaluation import fly as fly
     from jaxscp.lqr import LqrConfig as LqrConfig
     from jaxscp.montecarlo.rollout import load_funnel as load_funnel
+    from jaxscp.obstacles import Cylinder as Cylinder
+    from jaxscp.obstacles import Sphere as Sphere
     from jaxscp.planning import plan as plan
     from jaxscp.scp import ScpEngine as ScpEngine
     from jaxscp.scp import ScpError as ScpError

@@ -12,6 +12,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from jaxscp.obstacles import SHAPES, Cylinder, Obstacle, Sphere, obstacle_from_mapping
+
 T = TypeVar("T")
 
 Vec3 = tuple[float, float, float]
@@ -39,6 +41,8 @@ def _convert(value: Any, annotation: Any, path: str) -> Any:
         if value is None and type(None) in args:
             return None
         inner = [a for a in args if a is not type(None)]
+        if len(inner) > 1 and set(inner) <= set(SHAPES.values()):  # `shape` picks the class
+            return obstacle_from_mapping(value, path)
         return _convert(value, inner[0], path)
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, Mapping):
@@ -113,18 +117,6 @@ def to_mapping(obj: Any) -> Any:
 
 
 @dataclass(frozen=True, kw_only=True)
-class Sphere:
-    """A spherical obstacle."""
-
-    center: Vec3  # m
-    radius: float  # m
-
-    def __post_init__(self) -> None:
-        if not self.radius > 0:
-            raise ConfigError(f"radius: must be > 0, got {self.radius}")
-
-
-@dataclass(frozen=True, kw_only=True)
 class Scenario:
     """The planning problem: vehicle, boundary states, time grid, obstacles and limits."""
 
@@ -134,7 +126,8 @@ class Scenario:
     x_final: Vec6  # (m, m/s)
     n_intervals: int  # N; the grid has N + 1 nodes
     dt: float  # s, node spacing
-    obstacles: tuple[Sphere, ...] = ()
+    # spheres and vertical cylinders to avoid, each a table (see [[scenario.obstacles]])
+    obstacles: tuple[Obstacle, ...] = ()
     u_min: Vec3  # N, per-axis force box
     u_max: Vec3  # N
     x_min: Vec6  # (m, m/s), state box
@@ -189,12 +182,18 @@ class Scenario:
             x = np.array(getattr(self, name))
             if np.any(x < np.array(self.x_min)) or np.any(x > np.array(self.x_max)):
                 raise ConfigError(f"{name}: outside the state box")
-            for j, sphere in enumerate(self.obstacles):
-                d = np.linalg.norm(x[:3] - np.array(sphere.center))
-                if d <= sphere.radius:
+            for j, obstacle in enumerate(self.obstacles):
+                if isinstance(obstacle, Sphere):
+                    d = np.linalg.norm(x[:3] - np.array(obstacle.center))
+                    if d <= obstacle.radius:
+                        raise ConfigError(
+                            f"{name}: position {tuple(x[:3])} lies inside obstacles[{j}] "
+                            f"(distance {d:.3f} m <= radius {obstacle.radius} m)"
+                        )
+                elif (sd := float(obstacle.signed_distance(x[:3]))) <= 0:
                     raise ConfigError(
                         f"{name}: position {tuple(x[:3])} lies inside obstacles[{j}] "
-                        f"(distance {d:.3f} m <= radius {sphere.radius} m)"
+                        f"(a cylinder; signed distance {sd:.3f} m <= 0)"
                     )
 
     @property
@@ -206,15 +205,35 @@ class Scenario:
     def t_final(self) -> float:
         return self.n_intervals * self.dt
 
+    def _spheres_only(self, what: str) -> tuple[Sphere, ...]:
+        for j, obstacle in enumerate(self.obstacles):
+            if not isinstance(obstacle, Sphere):
+                raise ConfigError(
+                    f"scenario.obstacles[{j}]: a {type(obstacle).__name__.lower()}, but "
+                    f"{what} is defined for spheres only (see jaxscp.obstacles)"
+                )
+        return self.obstacles
+
     @property
     def centers(self) -> np.ndarray:
-        """Obstacle centres, shape (J, 3), m."""
-        return np.array([s.center for s in self.obstacles], dtype=float).reshape(-1, 3)
+        """Sphere centres, shape (J, 3), m; ConfigError if an obstacle is not a sphere."""
+        spheres = self._spheres_only("Scenario.centers")
+        return np.array([s.center for s in spheres], dtype=float).reshape(-1, 3)
 
     @property
     def radii(self) -> np.ndarray:
-        """Obstacle radii, shape (J,), m."""
-        return np.array([s.radius for s in self.obstacles], dtype=float)
+        """Sphere radii, shape (J,), m; ConfigError if an obstacle is not a sphere."""
+        return np.array([s.radius for s in self._spheres_only("Scenario.radii")], dtype=float)
+
+    @property
+    def spheres(self) -> tuple[Sphere, ...]:
+        """The obstacles that are spheres, in order."""
+        return tuple(o for o in self.obstacles if isinstance(o, Sphere))
+
+    @property
+    def cylinders(self) -> tuple[Cylinder, ...]:
+        """The obstacles that are cylinders, in order."""
+        return tuple(o for o in self.obstacles if isinstance(o, Cylinder))
 
     def times(self) -> np.ndarray:
         """Node times, shape (N + 1,), s."""
@@ -356,6 +375,7 @@ def scenario_from_mapping(data: Mapping[str, Any], path: str = "scenario") -> Sc
 __all__ = [
     "AXES",
     "ConfigError",
+    "Cylinder",
     "WindConfig",
     "axis_indices",
     "check_wind_axes",

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from jaxscp.deferred import pytree
+from jaxscp.obstacles import Cylinder
 
 if TYPE_CHECKING:
     import jax
@@ -39,20 +40,33 @@ def fuel_integral(u_start: Any, u_end: Any, dt: float, xp: ModuleType = np) -> A
     return dt * xp.sum(xp.asarray(GL_WEIGHTS)[:, None] * norms, axis=(-2, -1))
 
 
-def clearance(p: Any, centers: Any, radii: Any, xp: ModuleType = np) -> Any:
-    """Signed distance (m) to the nearest sphere surface, p (..., 3) -> (...)."""
+def clearance(
+    p: Any, centers: Any, radii: Any, xp: ModuleType = np, cylinders: tuple[Cylinder, ...] = ()
+) -> Any:
+    """Signed distance (m) to the nearest obstacle surface, p (..., 3) -> (...): the spheres
+    (centres (J, 3), radii (J,)), then the cylinders."""
     if centers.shape[0] == 0:
-        return xp.full(p.shape[:-1], xp.inf)
-    d = xp.linalg.norm(p[..., None, :] - centers, axis=-1) - radii
-    return xp.min(d, axis=-1)
+        d = xp.full(p.shape[:-1], xp.inf)
+    else:
+        d = xp.min(xp.linalg.norm(p[..., None, :] - centers, axis=-1) - radii, axis=-1)
+    for cylinder in cylinders:
+        d = xp.minimum(d, cylinder.signed_distance(p, xp))
+    return d
 
 
-def node_violation(p: Any, centers: Any, radii: Any, xp: ModuleType = np) -> Any:
-    """The thesis's sum_k sum_j max(0, R_j - ||p_k - c_j||) (m), p (K, 3)."""
+def node_violation(
+    p: Any, centers: Any, radii: Any, xp: ModuleType = np, cylinders: tuple[Cylinder, ...] = ()
+) -> Any:
+    """The thesis's sum_k sum_j max(0, -sd_j(p_k)) (m), p (K, 3): for a sphere
+    max(0, R_j - ||p_k - c_j||); the spheres, then the cylinders."""
     if centers.shape[0] == 0:
-        return xp.zeros(p.shape[:-2])
-    d = xp.linalg.norm(p[..., None, :] - centers, axis=-1) - radii
-    return xp.sum(xp.maximum(0.0, -d), axis=(-2, -1))
+        total = xp.zeros(p.shape[:-2])
+    else:
+        d = xp.linalg.norm(p[..., None, :] - centers, axis=-1) - radii
+        total = xp.sum(xp.maximum(0.0, -d), axis=(-2, -1))
+    for cylinder in cylinders:
+        total = total + xp.sum(xp.maximum(0.0, -cylinder.signed_distance(p, xp)), axis=-1)
+    return total
 
 
 @pytree  # registered with jax.tree_util once JAX is imported
@@ -84,16 +98,19 @@ class FlightMetrics:
         )
 
 
-def _metrics(xp, x, u_start, u_end, path, centers, radii, x_final, dt) -> FlightMetrics:
+def _metrics(
+    xp, x, u_start, u_end, path, centers, radii, x_final, dt, cylinders=()
+) -> FlightMetrics:
     centers, radii = xp.asarray(centers), xp.asarray(radii)
     p = x[..., :3]
-    node_clear = xp.min(clearance(p, centers, radii, xp), axis=-1)
-    path_clear = xp.minimum(xp.min(clearance(path, centers, radii, xp), axis=-1), node_clear)
+    node_clear = xp.min(clearance(p, centers, radii, xp, cylinders), axis=-1)
+    path_clear = clearance(path, centers, radii, xp, cylinders)
+    path_clear = xp.minimum(xp.min(path_clear, axis=-1), node_clear)
     thrust = xp.maximum(xp.linalg.norm(u_start, axis=-1), xp.linalg.norm(u_end, axis=-1))
     return FlightMetrics(
         fuel=fuel(u_start, xp),
         fuel_integral=fuel_integral(u_start, u_end, dt, xp),
-        node_violation=node_violation(p, centers, radii, xp),
+        node_violation=node_violation(p, centers, radii, xp, cylinders),
         min_clearance_node=node_clear,
         min_clearance_path=path_clear,
         collided=path_clear < 0,
@@ -107,7 +124,7 @@ def _jitted_metrics():
     import jax
     import jax.numpy as jnp
 
-    return jax.jit(functools.partial(_metrics, jnp), static_argnames=("dt",))
+    return jax.jit(functools.partial(_metrics, jnp), static_argnames=("dt", "cylinders"))
 
 
 def flight_metrics(
@@ -119,11 +136,15 @@ def flight_metrics(
     radii: jax.Array,
     x_final: jax.Array,
     dt: float,
+    cylinders: tuple[Cylinder, ...] = (),
 ) -> FlightMetrics:
     """Metrics of a flight: nodes x (K, 6), controls per interval u_start/u_end (N, 3), and the
-    positions along the continuous path (M, 3) including the nodes. One compiled program per
-    shape (vmapped inside the batch evaluators)."""
-    return _jitted_metrics()(x, u_start, u_end, path, centers, radii, x_final, dt=dt)
+    positions along the continuous path (M, 3) including the nodes, against the spheres
+    (centers (J, 3), radii (J,)) and the cylinders (compiled in as constants). One compiled
+    program per shape (vmapped inside the batch evaluators)."""
+    return _jitted_metrics()(
+        x, u_start, u_end, path, centers, radii, x_final, dt=dt, cylinders=tuple(cylinders)
+    )
 
 
 def plan_metrics(scenario, plan, points_per_interval: int = 20) -> FlightMetrics:
@@ -140,8 +161,15 @@ def plan_metrics(scenario, plan, points_per_interval: int = 20) -> FlightMetrics
         u[:-1],
         u[1:],
         states[:, :3],
-        np.asarray(scenario.centers, dtype=float),
-        np.asarray(scenario.radii, dtype=float),
+        *sphere_arrays(scenario),
         np.asarray(scenario.x_final, dtype=float),
         scenario.dt,
+        scenario.cylinders,
     )
+
+
+def sphere_arrays(scenario) -> tuple[np.ndarray, np.ndarray]:
+    """The scenario's sphere centres (J, 3) and radii (J,) (m), its cylinders left out."""
+    spheres = scenario.spheres
+    centers = np.array([s.center for s in spheres], dtype=float).reshape(-1, 3)
+    return centers, np.array([s.radius for s in spheres], dtype=float)

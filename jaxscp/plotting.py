@@ -13,32 +13,65 @@ import numpy as np  # noqa: E402
 
 from jaxscp.config import Scenario  # noqa: E402
 from jaxscp.dynamics import dense_states  # noqa: E402
+from jaxscp.obstacles import Cylinder, Obstacle  # noqa: E402
 from jaxscp.trajectory import Trajectory  # noqa: E402
 
 OBSTACLE_STYLE = dict(facecolor="tab:gray", edgecolor="k", alpha=0.35, lw=1.0)
 
 
 def draw_obstacles(ax, scenario: Scenario, plane: str = "xy", margin: float = 0.0) -> None:
-    """Obstacle cross-sections through their centres, to scale, in `plane` ('xy' or 'xz')."""
-    i, j = (0, 1) if plane == "xy" else (0, 2)
-    for s in scenario.obstacles:
-        c = np.asarray(s.center)
-        ax.add_patch(plt.Circle((c[i], c[j]), s.radius, **OBSTACLE_STYLE))
+    """Obstacle cross-sections through their centres, to scale, in `plane` ('xy' or 'xz'): a
+    sphere a circle; a cylinder a circle from above, a rectangle from the side (an unbounded
+    end drawn to the scene's edge). `margin` > 0 adds the grown outline, dashed."""
+    for obstacle in scenario.obstacles:
+        ax.add_patch(_outline(scenario, obstacle, plane, **OBSTACLE_STYLE))
         if margin > 0:
-            ax.add_patch(
-                plt.Circle((c[i], c[j]), s.radius + margin, fill=False, ls="--", ec="k", lw=0.8)
-            )
+            grown = obstacle.inflated(margin)
+            ax.add_patch(_outline(scenario, grown, plane, fill=False, ls="--", ec="k", lw=0.8))
     ax.set_aspect("equal")
     ax.set_xlabel(f"{plane[0]} [m]")
     ax.set_ylabel(f"{plane[1]} [m]")
     ax.grid(alpha=0.3)
 
 
-def scene_limits(scenario: Scenario, axis: int, pad: float = 1.0) -> tuple[float, float]:
-    """The span (m) along `axis` of the start, the goal and every obstacle, padded by `pad`."""
+def _outline(scenario: Scenario, obstacle: Obstacle, plane: str, **style):
+    """The patch of one obstacle's section in `plane`."""
+    if isinstance(obstacle, Cylinder):
+        x, y = obstacle.center
+        if plane == "xy":
+            return plt.Circle((x, y), obstacle.radius, **style)
+        lo, hi = _z_span(scenario, obstacle)
+        return plt.Rectangle((x - obstacle.radius, lo), 2 * obstacle.radius, hi - lo, **style)
+    i, j = (0, 1) if plane == "xy" else (0, 2)
+    c = np.asarray(obstacle.center)
+    return plt.Circle((c[i], c[j]), obstacle.radius, **style)
+
+
+def _z_span(scenario: Scenario, cylinder: Cylinder) -> tuple[float, float]:
+    """A cylinder's (bottom, top) in m, an unbounded end cut at the scene's edge."""
+    lo, hi = cylinder.z_range
+    edge = _ends(scenario, 2, finite_only=True)
+    reach = 1.0 + max([0.0, *(o.radius for o in scenario.obstacles)])
+    lo = lo if np.isfinite(lo) else min(edge) - reach
+    hi = hi if np.isfinite(hi) else max(edge) + reach
+    return lo, hi
+
+
+def _ends(scenario: Scenario, axis: int, finite_only: bool = False) -> list[float]:
+    """The start's, the goal's and every obstacle's extreme coordinates (m) along `axis`."""
     ends = [scenario.x_init[axis], scenario.x_final[axis]]
-    for s in scenario.obstacles:
-        ends += [s.center[axis] - s.radius, s.center[axis] + s.radius]
+    for o in scenario.obstacles:
+        if isinstance(o, Cylinder) and axis == 2:
+            ends += [z for z in (o.z_min, o.z_max) if z is not None]
+        elif not (finite_only and isinstance(o, Cylinder)):
+            ends += [o.center[axis] - o.radius, o.center[axis] + o.radius]
+    return ends
+
+
+def scene_limits(scenario: Scenario, axis: int, pad: float = 1.0) -> tuple[float, float]:
+    """The span (m) along `axis` of the start, the goal and every obstacle, padded by `pad`
+    (a cylinder's unbounded ends left out)."""
+    ends = _ends(scenario, axis)
     return min(ends) - pad, max(ends) + pad
 
 
@@ -66,15 +99,19 @@ def nominal_figures(scenario: Scenario, nominal: Trajectory, folder: Path) -> No
     ax = fig.add_subplot(projection="3d")
     u, v = np.mgrid[0 : 2 * np.pi : 30j, 0 : np.pi : 15j]
     for s in scenario.obstacles:
-        c = np.asarray(s.center)
-        ax.plot_surface(
-            c[0] + s.radius * np.cos(u) * np.sin(v),
-            c[1] + s.radius * np.sin(u) * np.sin(v),
-            c[2] + s.radius * np.cos(v),
-            color="tab:gray",
-            alpha=0.3,
-            linewidth=0,
-        )
+        if isinstance(s, Cylinder):
+            lo, hi = _z_span(scenario, s)
+            height = lo + (hi - lo) * v / np.pi
+            surface = (s.center[0] + s.radius * np.cos(u), s.center[1] + s.radius * np.sin(u))
+            surface += (height,)
+        else:
+            c = np.asarray(s.center)
+            surface = (
+                c[0] + s.radius * np.cos(u) * np.sin(v),
+                c[1] + s.radius * np.sin(u) * np.sin(v),
+                c[2] + s.radius * np.cos(v),
+            )
+        ax.plot_surface(*surface, color="tab:gray", alpha=0.3, linewidth=0)
     ax.plot(path[:, 0], path[:, 1], path[:, 2], color="tab:blue", lw=1.5)
     ax.scatter(x[:, 0], x[:, 1], x[:, 2], color="tab:blue", s=8)
     ax.set_xlabel("x [m]")

@@ -19,8 +19,6 @@ from typing import Any
 # Documentation for fields that carry no comment in their class, keyed "ClassName.field".
 # A field with neither is an error (see `field_docs`), so a new key cannot go undocumented.
 SUPPLEMENT: dict[str, str] = {
-    "Scenario.obstacles": "spheres to avoid, each a table {center, radius} "
-    "(see [[scenario.obstacles]])",
     "Scenario.x_max": "(m, m/s), upper corner of the state box",
     "Scenario.wind_channel": "how the wind enters: drift (p' = v + w, wind in m/s), "
     "force (v' = u/m + g + w, wind in m/s^2) or drag (v' = u/m + g - (c/m)(v - w), m/s)",
@@ -125,7 +123,7 @@ def type_text(annotation: Any) -> str:
     origin, args = typing.get_origin(annotation), typing.get_args(annotation)
     if origin in (typing.Union, types.UnionType):
         inner = [a for a in args if a is not type(None)]
-        return " or ".join(type_text(a) for a in inner)
+        return " or ".join(dict.fromkeys(type_text(a) for a in inner))  # table | table: table
     if origin is typing.Literal:
         return "one of " + ", ".join(_toml(a) for a in args)
     if origin is tuple:
@@ -204,7 +202,7 @@ def config_table(
 
 def tables() -> list[Table]:
     """Every table of a study file, top level first, then in the order a study reads them."""
-    from jaxscp.config import PRESETS, Scenario, ScpConfig, Sphere, WindConfig
+    from jaxscp.config import PRESETS, Cylinder, Scenario, ScpConfig, Sphere, WindConfig
     from jaxscp.lqr import LqrConfig
     from jaxscp.study import SECTIONS, WIND_FIELDS, WIND_SECTIONS
 
@@ -237,6 +235,19 @@ def tables() -> list[Table]:
         "override it",
     )
     scenario = dataclasses.replace(scenario, keys=(preset, *scenario.keys))
+    cylinder = config_table(
+        "scenario.obstacles.cylinder",
+        Cylinder,
+        header='[[scenario.obstacles]] with shape = "cylinder"',
+    )
+    shape = Key(
+        name="shape",
+        type='"cylinder"',
+        default="required",
+        literal=False,
+        doc='the obstacle\'s shape: "cylinder" (left out, or "sphere": a sphere)',
+    )
+    cylinder = dataclasses.replace(cylinder, keys=(shape, *cylinder.keys))
     wind_users = " and ".join(f"[{k}]" for k in WIND_SECTIONS)
     out = [
         top,
@@ -245,8 +256,10 @@ def tables() -> list[Table]:
             "scenario.obstacles",
             Sphere,
             header="[[scenario.obstacles]]",
-            note="One table per sphere (or an inline array of {center, radius} tables).",
+            note="One table per sphere (or an inline array of {center, radius} tables); "
+            'shape = "sphere" may be written, a cylinder is the next table.',
         ),
+        cylinder,
         config_table("scp", ScpConfig, note="Optional."),
         config_table("lqr", LqrConfig, note="Optional."),
         config_table("wind", WindConfig, note=f"Required with {wind_users}, which read it."),

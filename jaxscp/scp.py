@@ -10,8 +10,9 @@ import cvxpy as cp
 import numpy as np
 import pandas as pd
 
-from jaxscp.config import Scenario, ScpConfig
+from jaxscp.config import ConfigError, Scenario, ScpConfig
 from jaxscp.dynamics import NU, NX, foh_map, intra_interval_maps
+from jaxscp.obstacles import DEGENERATE, Cylinder, Sphere
 from jaxscp.trajectory import Trajectory
 
 ACCEPTED_STATUSES = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
@@ -112,6 +113,13 @@ class ConvexSubproblem:
         terminal: str,
     ):
         self.scenario, self.config, self.n_intervals = scenario, config, n_intervals
+        if config.obstacle_linearization == "barrier":
+            for j, obstacle in enumerate(scenario.obstacles):
+                if not isinstance(obstacle, Sphere):
+                    raise ConfigError(
+                        f"scp.obstacle_linearization: 'barrier' is defined for spheres only, "
+                        f"obstacles[{j}] is a {type(obstacle).__name__.lower()}"
+                    )
         N, K, J = n_intervals, n_intervals + 1, len(scenario.obstacles)
         P = config.points_per_interval
         step = foh_map(scenario)
@@ -236,27 +244,13 @@ class ConvexSubproblem:
             [np.zeros((self.n_intervals + 1, 3)), inner_offsets.reshape(-1, 3)]
         )
         tangent = np.asarray(segment.x_final[:3]) - np.asarray(segment.x_init[:3])
-        for j, sphere in enumerate(scen.obstacles):
-            center = np.asarray(sphere.center)
-            R = sphere.radius + cfg.clearance_buffer + segment.radius_margin
-            diff = p_ref - center
-            dist = np.linalg.norm(diff, axis=1)
-            degenerate = dist < 1e-9 * R
-            normal = np.where(
-                degenerate[:, None],
-                tie_break_normal(cfg.tie_break_direction, tangent),
-                diff / np.where(degenerate, 1.0, dist)[:, None],
-            )
-            if cfg.obstacle_linearization == "signed_distance":
-                a = normal / R
-                b = 1.0 + normal @ center / R
-            else:
-                g = 1.0 - dist**2 / R**2
-                a = 2.0 * diff / R**2
-                b = g + np.sum(a * p_ref, axis=1)
-                # At the centre the barrier's gradient vanishes: use the signed-distance row.
-                a[degenerate] = normal[degenerate] / R
-                b[degenerate] = 1.0 + normal[degenerate] @ center / R
+        tie_break = tie_break_normal(cfg.tie_break_direction, tangent)
+        radial = horizontal_tie_break(cfg.tie_break_direction, tangent)
+        for j, obstacle in enumerate(scen.obstacles):
+            grown = obstacle.inflated(cfg.clearance_buffer).inflated(segment.radius_margin)
+            a, b = grown.halfspace(p_ref, radial if isinstance(grown, Cylinder) else tie_break)
+            if cfg.obstacle_linearization == "barrier":
+                a, b = _barrier_rows(grown, p_ref, a, b)
             self.obs_a[j].value = a
             self.obs_b[j].value = b - np.sum(a * offsets, axis=1)
 
@@ -287,6 +281,23 @@ class ConvexSubproblem:
         return str(self.problem.status), time.perf_counter() - t0
 
 
+def _barrier_rows(
+    sphere: Sphere, p_ref: np.ndarray, a_sd: np.ndarray, b_sd: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of the barrier 1 - |p - c|^2 / R^2 <= 0 linearised about p_ref; at the centre,
+    where its gradient vanishes, the signed-distance rows (a_sd, b_sd)."""
+    center, R = np.asarray(sphere.center), sphere.radius
+    diff = p_ref - center
+    dist = np.linalg.norm(diff, axis=1)
+    degenerate = dist < DEGENERATE * R
+    g = 1.0 - dist**2 / R**2
+    a = 2.0 * diff / R**2
+    b = g + np.sum(a * p_ref, axis=1)
+    a[degenerate] = a_sd[degenerate]
+    b[degenerate] = b_sd[degenerate]
+    return a, b
+
+
 def tie_break_normal(direction: tuple[float, float, float], tangent: np.ndarray) -> np.ndarray:
     """Unit push-out direction used where the reference sits exactly on a sphere's centre:
     `direction` with its component along the path tangent removed."""
@@ -298,6 +309,16 @@ def tie_break_normal(direction: tuple[float, float, float], tangent: np.ndarray)
     if np.linalg.norm(d) < 1e-12:
         d = np.cross(t, [0.0, 0.0, 1.0]) if abs(t[2]) < 0.9 else np.cross(t, [1.0, 0.0, 0.0])
     return d / np.linalg.norm(d)
+
+
+def horizontal_tie_break(direction: tuple[float, float, float], tangent: np.ndarray) -> np.ndarray:
+    """Unit horizontal push-out direction used where the reference sits on a cylinder's axis:
+    `tie_break_normal` of the horizontal parts of `direction` and the path tangent (+x if
+    both vanish)."""
+    d, t = np.array([*direction[:2], 0.0]), np.append(np.asarray(tangent, float)[:2], 0.0)
+    if np.linalg.norm(d) == 0 and np.linalg.norm(t) == 0:
+        return np.array([1.0, 0.0, 0.0])
+    return tie_break_normal(tuple(d), t)
 
 
 def converged(history: list[ScpIteration], config: ScpConfig) -> bool:

@@ -12,7 +12,7 @@ import pytest
 
 from jaxscp import schema
 from jaxscp.cli import main
-from jaxscp.config import ConfigError, Scenario, ScpConfig, Sphere, WindConfig, to_mapping
+from jaxscp.config import ConfigError, Cylinder, Scenario, ScpConfig, Sphere, WindConfig, to_mapping
 from jaxscp.lqr import LqrConfig
 from jaxscp.study import SECTIONS, WIND_FIELDS, WIND_SECTIONS, section_module, study_from_mapping
 
@@ -32,6 +32,7 @@ def init_fields(cls: type) -> list[dataclasses.Field]:
 CONFIGS = {
     "scenario": Scenario,
     "scenario.obstacles": Sphere,
+    "scenario.obstacles.cylinder": Cylinder,
     "scp": ScpConfig,
     "lqr": LqrConfig,
     "wind": WindConfig,
@@ -47,7 +48,7 @@ def test_every_field_of_every_config_dataclass_is_listed(name):
     fields = [f.name for f in init_fields(cls)]
     if name in WIND_SECTIONS:  # set once, in [wind]
         fields = [f for f in fields if f not in WIND_FIELDS.values()]
-    extra = ["preset"] if name == "scenario" else []
+    extra = {"scenario": ["preset"], "scenario.obstacles.cylinder": ["shape"]}.get(name, [])
     assert [k.name for k in table.keys] == extra + fields
     for key in table.keys:
         assert key.doc.strip() and key.type and key.default, (name, key.name)
@@ -72,8 +73,10 @@ def test_every_key_of_the_shipped_studies_is_in_the_schema():
                 assert key in {k.name for k in tables[""].keys}, (path.name, key)
                 continue
             assert set(value) <= {k.name for k in tables[key].keys}, (path.name, key)
-            for sphere in value.get("obstacles", []) if key == "scenario" else []:
-                assert set(sphere) <= {k.name for k in tables["scenario.obstacles"].keys}
+            for obstacle in value.get("obstacles", []) if key == "scenario" else []:
+                shape = ".cylinder" if obstacle.get("shape") == "cylinder" else ""
+                keys = {k.name for k in tables["scenario.obstacles" + shape].keys}
+                assert set(obstacle) - {"shape"} <= keys
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))

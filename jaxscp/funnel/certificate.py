@@ -12,7 +12,9 @@ s_0 = 1/c_0, s_{k+1} = (alpha - lambda) s_k + lambda and checks, with the gains 
     there is simple);
   * the position projection s_k Q_k,pp keeps its exact distance from every sphere centre
     >= the radius, at the nodes and at intermediate points of each interval (there the set is
-    the image of E_k plus the position part of the wind so far);
+    the image of E_k plus the position part of the wind so far); from every cylinder its
+    support-function separation (`jaxscp.obstacles.support_clearance`, a lower bound on the
+    distance, the distance itself at its best direction) >= 0;
   * the worst-case control over E_k at both ends of the FOH ramp stays in the actuator limits.
 """
 
@@ -29,6 +31,7 @@ import scipy.optimize
 
 from jaxscp.config import Scenario
 from jaxscp.dynamics import intra_interval_maps, zoh_map
+from jaxscp.metrics import sphere_arrays
 
 TOL = 1e-9  # relative slack of the ratio checks (floating point only)
 RTOL = 4 * np.finfo(float).eps
@@ -366,15 +369,22 @@ def certify(
         thrust[k] = thrust_margins(scenario, u_nom[k], u_nom[k + 1], gains[k], s[k] * Q[k])
         if not thrust[k] >= 0.0:
             failures.append(f"thrust at interval {k}: margin {thrust[k]:.4g} N < 0")
-    centers, radii = scenario.centers, scenario.radii
+    centers, radii = sphere_arrays(scenario)
+
+    def clearance(p: np.ndarray, M: np.ndarray, rho: float) -> float:
+        best = min_clearance(centers, radii, p, M, wind_axes, rho)
+        for cylinder in scenario.cylinders:
+            best = min(best, cylinder.ellipsoid_clearance(p, M, wind_axes, rho))
+        return best
+
     clear_node = np.full(N + 1, np.inf)
     for k in range(N + 1):
         M = s[k] * Q[k][:3, :3]
-        clear_node[k] = min_clearance(centers, radii, x_nom[k, :3], M, wind_axes, 0.0)
+        clear_node[k] = clearance(x_nom[k, :3], M, 0.0)
         if not clear_node[k] >= 0.0:
             failures.append(f"clearance at node {k}: {clear_node[k]:.4g} m < 0")
     clear_between = np.full(N, np.inf)
-    if points_per_interval > 0 and len(radii):
+    if points_per_interval > 0 and scenario.obstacles:
         taus = scenario.dt * np.arange(1, points_per_interval + 1) / (points_per_interval + 1)
         inner = intra_interval_maps(scenario, taus)
         zmaps = [zoh_map(scenario, float(t)) for t in taus]
@@ -389,9 +399,7 @@ def certify(
                 Acl = (zm.A + zm.B @ gains[k])[:3]
                 M = s[k] * Acl @ Q[k] @ Acl.T
                 rho = float(between_radius(tau))
-                clear_between[k] = min(
-                    clear_between[k], min_clearance(centers, radii, p_nom, M, wind_axes, rho)
-                )
+                clear_between[k] = min(clear_between[k], clearance(p_nom, M, rho))
             if not clear_between[k] >= 0.0:
                 failures.append(f"clearance inside interval {k}: {clear_between[k]:.4g} m < 0")
     return Certificate(

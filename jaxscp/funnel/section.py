@@ -25,8 +25,8 @@ def validate(cfg: FunnelConfig, scenario: Scenario) -> None:
         raise ConfigError(f"funnel.solver: {cfg.solver} is not installed (or not licensed)")
     reach = np.sqrt(3.0) * cfg.init_pos_radius
     p0 = np.array(scenario.x_init[:3])
-    for j, (o, r) in enumerate(zip(scenario.centers, scenario.radii)):
-        if np.linalg.norm(p0 - o) - r <= reach:
+    for j, obstacle in enumerate(scenario.obstacles):
+        if obstacle.signed_distance(p0) <= reach:
             raise ConfigError(
                 f"funnel.init_pos_radius: the initial set reaches obstacles[{j}] from x_init"
             )

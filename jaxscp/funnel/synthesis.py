@@ -138,10 +138,14 @@ def _offsets(n: int, dt: float) -> np.ndarray:
 
 
 def _obstacle_gap(scenario: Scenario, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals from each centre to p (J, 3) and the distances minus radius (J,)."""
-    diff = p[None, :] - scenario.centers
-    dist = np.linalg.norm(diff, axis=1)
-    return diff / np.maximum(dist, 1e-12)[:, None], dist - scenario.radii
+    """Each obstacle's outward unit normal at p (J, 3) and the signed distance of p (J,): the
+    set n' Q n <= c gap^2 keeps the ellipsoid on p's side of the tangent plane."""
+    if not scenario.cylinders:  # spheres only: one array expression
+        diff = p[None, :] - scenario.centers
+        dist = np.linalg.norm(diff, axis=1)
+        return diff / np.maximum(dist, 1e-12)[:, None], dist - scenario.radii
+    pairs = [obstacle.gap(p) for obstacle in scenario.obstacles]
+    return np.array([n for n, _ in pairs]), np.array([g for _, g in pairs])
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -79,12 +79,12 @@ def thesis_funnel(
     for k in range(N + 1):
         cons += [Q[k] >> cfg.floor * eye, Q[k] << vq[k] * eye]
         p = x_nom[k, :3]
-        for o, r in zip(scenario.centers, scenario.radii):
+        for obstacle in scenario.obstacles:
             for axis in range(3):
                 for sign in (1.0, -1.0):
                     a = np.zeros(3)
                     a[axis] = sign
-                    gap = float(a @ (p - o)) - r  # nominal beyond this face of the bounding box
+                    gap = obstacle.plane_gap(a, p)  # nominal beyond this bounding-box face
                     if gap > 0:
                         cons.append(a @ Q[k][:3, :3] @ a <= c[k] * gap**2)
     for k in range(N):

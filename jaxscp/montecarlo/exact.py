@@ -51,6 +51,19 @@ WINDOW_HALF = 2  # sub-steps minimised exactly on each side of the sampled minim
 TINY = 1e-30  # guards divisions, representable in float32
 
 
+def no_exact_cylinders(exactness: str) -> str:
+    """The one-line refusal of exact or bounded verdicts for a scenario with a cylinder."""
+    return (
+        f"exactness: {exactness!r} verdicts minimise the distance to sphere centres; the "
+        "scenario has a cylinder: use exactness = 'sampled' (clearance at the sub-step ends)"
+    )
+
+
+def _spheres_only(ref: Reference, what: str) -> None:
+    if ref.cylinders:
+        raise ValueError(f"{what}: {no_exact_cylinders('exact')}")
+
+
 def exact_tol(dtype: Any) -> float:
     """A certified flight's clearance is within this (m) of the continuous minimum."""
     return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-4
@@ -182,6 +195,7 @@ def sampled_bound(
     """A certified lower bound of a flight's continuous path clearance from its sampled minimum
     squared distance per sphere, its largest force (N), its path speed bound (m/s) and its
     largest |w| (force wind): |p''| <= |u|max / m + |g| + |w| (force)."""
+    _spheres_only(ref, "sampled_bound")
     form = polynomial_form(plant)
     h = form["h"]
     gravity = math.sqrt(sum((zv / h) ** 2 for zv in plant.zv))
@@ -242,6 +256,7 @@ def refine_flight(
     sub-step ends over all spheres `node_clear` (N,), the start's squared sphere distances,
     the sampled minimum squared distance per sphere `path_d2`, the flight's largest
     |u / m + g|, and `ramp(k, x)`: interval k's saturated force ramp from its start state."""
+    _spheres_only(ref, "refine_flight")
     form = polynomial_form(plant)
     S, h, N = plant.n_substeps, plant.pv, nodes[0].shape[0]
     dt, dtype, J = S * h, nodes[0].dtype, len(ref.radii)
@@ -424,6 +439,7 @@ def exact_clearance(plant: Plant, ref: Reference, cubics: np.ndarray) -> np.ndar
     """The exact minimum path clearance (n,) of flights given as sub-step cubics
     (n, N, S, 3, 4): per sphere, every sub-step whose lower bound lies below the best value
     found so far is minimised exactly."""
+    _spheres_only(ref, "exact_clearance")
     n = cubics.shape[0]
     best = np.full(n, np.inf)
     lows, centers = [], [np.asarray(c, float) for c in ref.centers]
@@ -478,6 +494,7 @@ def reexamine(
     batch padded to one of few sizes, so few shapes compile): every sub-step minimised as in
     the kernel's window, and the flights that leaves uncertified by the roots of D'
     (`exact_clearance`). float64 whatever the flights' dtype."""
+    _spheres_only(ref, "reexamine")
     wind, eta0 = np.asarray(wind), np.asarray(eta0)
     n = len(wind)
     pad = padding(n, smallest=8)

@@ -35,8 +35,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxscp.config import ConfigError, Scenario
-from jaxscp.metrics import GL_NODES, GL_WEIGHTS
+from jaxscp.metrics import GL_NODES, GL_WEIGHTS, sphere_arrays
 from jaxscp.montecarlo import exact as exact_clearance
+from jaxscp.montecarlo.exact import no_exact_cylinders
+from jaxscp.obstacles import Cylinder
 from jaxscp.simulate import substep_maps
 from jaxscp.wind import check_axes
 
@@ -135,6 +137,7 @@ class Reference:
         metadata=dict(static=True)
     )  # (J, 3), m
     radii: tuple[float, ...] = dataclasses.field(metadata=dict(static=True))  # (J,), m
+    cylinders: tuple[Cylinder, ...] = dataclasses.field(default=(), metadata=dict(static=True))
 
 
 class Policy(Protocol):
@@ -245,6 +248,14 @@ def _ramp(
 
 def _dist2(p: Scalars, ref: Reference) -> list[jax.Array]:
     return [sum((p[i] - c[i]) ** 2 for i in range(3)) for c in ref.centers]
+
+
+def _gaps(p: Scalars, ref: Reference) -> list[jax.Array]:
+    """Signed distances (m) of positions p (per axis) to each cylinder."""
+    if not ref.cylinders:
+        return []
+    points = jnp.stack(jnp.broadcast_arrays(*p), axis=-1)
+    return [cylinder.signed_distance(points, jnp) for cylinder in ref.cylinders]
 
 
 def _ratio(q_inv: jax.Array, c: jax.Array, eta: Scalars) -> jax.Array:
@@ -406,7 +417,9 @@ def fly_exact(
 
 def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
     """`fly` (mode "sampled"), `fly_bounded` ("bounded") or `fly_exact` ("exact")."""
-    J = len(ref.radii)
+    J, C = len(ref.radii), len(ref.cylinders)  # spheres; cylinders (a generic path)
+    if C and mode != "sampled":
+        raise ConfigError(no_exact_cylinders(mode))
     stepped = isinstance(policy, ControllerPolicy)  # a Controller, its memory carried
     refine = mode == "exact" and J > 0  # nothing to refine without obstacles
     bounded = mode == "bounded" and J > 0
@@ -428,6 +441,9 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
         ratio_later=jnp.full(b, -jnp.inf, dtype) if with_ratio else zero,
     )
     carry0["path_d2"] = tuple(d0)
+    g0 = _gaps(x0[:3], ref)
+    if C:
+        carry0.update(path_gap=tuple(g0), node_gap=tuple(g0))
     if stepped:
         carry0["memory"] = policy.controller.init(jnp.stack(x0))
     if refine:  # node states and per-interval sampled clearance come out of the scan instead
@@ -450,6 +466,10 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
             out["node_violation"] = carry["node_violation"] + sum(
                 jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
             )
+            if C:
+                g = _gaps(x[:3], ref)
+                out["node_gap"] = tuple(jnp.minimum(a, b) for a, b in zip(carry["node_gap"], g))
+                out["node_violation"] += sum(jnp.maximum(0.0, -gj) for gj in g)
         if with_ratio:
             r = _ratio(q_inv, c, eta)
             worse = r > carry["ratio_max"]
@@ -490,9 +510,13 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
             return _closed_form(c, x[i], x[3 + i], us[i], du[i], w[:, i], i, windy)
 
         p = [closed_form(co["p"], i) for i in range(3)]
-        if J:
+        if J and not C:
             mins = _min_over_substeps(tuple(_dist2(p, ref)))
             out["path_d2"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_d2"], mins))
+        elif C:
+            mins = _min_over_substeps((*_dist2(p, ref), *_gaps(p, ref)))
+            out["path_d2"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_d2"], mins))
+            out["path_gap"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_gap"], mins[J:]))
         v_end = [closed_form(co["v_end"], i)[0] for i in range(3)]
         out["x"] = tuple(pi[-1] for pi in p) + tuple(v_end)
         if bounded:  # in the interval |p'| <= (|v_k| + |v_k+1| + A_k dt) / 2 + |w| (drift)
@@ -543,6 +567,10 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
         node_violation = carry["node_violation"] + sum(
             jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
         )
+        if C:
+            g = _gaps(x[:3], ref)
+            node_gap = [jnp.minimum(a, b) for a, b in zip(carry["node_gap"], g)]
+            node_violation = node_violation + sum(jnp.maximum(0.0, -gj) for gj in g)
     ratio_max, peak, later = carry["ratio_max"], carry["ratio_peak_node"], carry["ratio_later"]
     if with_ratio:
         r = _ratio(ref.q_inv[N], ref.c[N], tuple(x[i] - ref.x_nom[N, i] for i in range(6)))
@@ -575,13 +603,17 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
             carry["path_d2"],
             carry["accel_max"],
         )
-    elif J:
+    elif J or C:
+        cylinder_node = node_gap if C else []
+        cylinder_path = list(carry["path_gap"]) if C else []
         node_clear = jnp.min(
-            jnp.stack([jnp.sqrt(node_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
+            jnp.stack([jnp.sqrt(node_d2[j]) - ref.radii[j] for j in range(J)] + cylinder_node),
+            axis=0,
         )
         path_d2 = carry["path_d2"]
         path_clear = jnp.min(
-            jnp.stack([jnp.sqrt(path_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
+            jnp.stack([jnp.sqrt(path_d2[j]) - ref.radii[j] for j in range(J)] + cylinder_path),
+            axis=0,
         )
         path_clear = jnp.minimum(path_clear, node_clear)
     else:
@@ -700,14 +732,16 @@ def reference(
     else:
         q_inv, c = np.linalg.inv(funnel.Q), funnel.c
     a = partial(jnp.asarray, dtype=dtype)
+    centers, radii = sphere_arrays(scenario)
     return Reference(
         x_nom=a(x_nom),
         u_nom=a(u_nom),
         x_final=a(scenario.x_final),
         q_inv=a(q_inv),
         c=a(c),
-        centers=tuple(tuple(float(v) for v in row) for row in np.asarray(scenario.centers)),
-        radii=tuple(float(r) for r in np.asarray(scenario.radii)),
+        centers=tuple(tuple(float(v) for v in row) for row in centers),
+        radii=tuple(float(r) for r in radii),
+        cylinders=scenario.cylinders,
     )
 
 
@@ -889,7 +923,7 @@ def _kernel_key(plant, flights, wind, eta0, exactness) -> tuple:
     """What the compiled kernels of a chunk depend on (static data, shapes, dtypes)."""
     shapes = tuple((a.shape, str(a.dtype)) for a in (wind, eta0))
     statics = tuple(
-        (ref.centers, ref.radii, jax.tree.structure(policy), with_ratio)
+        (ref.centers, ref.radii, ref.cylinders, jax.tree.structure(policy), with_ratio)
         for ref, policy, with_ratio in flights.values()
     )
     return plant, shapes, statics, exactness
@@ -961,6 +995,8 @@ def fly_samples(
             f"exactness: {exactness!r} verdicts need the path's cubic form, which drag does not "
             "have; use exactness = 'sampled' (clearance at the sub-step ends)"
         )
+    if exactness != "sampled" and any(ref.cylinders for ref, _, _ in flights.values()):
+        raise ConfigError(no_exact_cylinders(exactness))
     n = stop - start
     parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in flights}
     pending: dict[str, list[tuple]] = {name: [] for name in flights}  # flagged flights
