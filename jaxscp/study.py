@@ -7,6 +7,7 @@ import contextlib
 import importlib
 import json
 import logging
+import multiprocessing
 import os
 import platform
 import re
@@ -18,6 +19,8 @@ import time
 import tomllib
 import warnings
 from collections.abc import Mapping
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -112,6 +115,7 @@ class StudyContext:
     options: RunOptions
     shared: dict[str, Any] = field(default_factory=dict)  # results handed between sections
     resources: dict[str, Any] = field(default_factory=dict)  # table name -> what `prepare` opened
+    precomputed: dict[str, Any] = field(default_factory=dict)  # table name -> its `precompute`
 
 
 def section_module(name: str):
@@ -360,42 +364,63 @@ def summarise_warnings(caught: list[warnings.WarningMessage]) -> list[dict[str, 
 
 
 def _write_results(study: Study, tmp: Path, options: RunOptions, resources: dict) -> dict:
-    """Every part of the study written into `tmp`; returns the manifest."""
+    """Every part of the study written into `tmp`; returns the manifest. A section module's
+    optional `precompute(study, cfg)` (work that needs the study alone, and no other section's
+    output) runs in another process from the start, where there are other sections to overlap
+    it with and a core for it; its value reaches the section's `run` as ctx.precomputed[key],
+    and that section runs after the others. What each section logs and warns is replayed in
+    the study's order, so the manifest is the one a run in one process writes."""
     from jaxscp import plotting  # matplotlib only when a study actually runs
     from jaxscp.metrics import plan_metrics
 
     t_start = time.perf_counter()
-    engine = ScpEngine(study.scenario, study.scp)
-    segment = nominal_segment(study.scenario)
-    t0 = time.perf_counter()
-    engine.subproblem_for(segment)
-    build_s = time.perf_counter() - t0
-    result = engine.solve(segment)
-    result.history_frame().to_csv(tmp / "scp_history.csv", index=False, float_format="%.10g")
-    if not result.converged:
-        hint = obstacle_hint(study.scenario, study.scp.clearance_buffer)
-        raise StudyFailed(f"nominal SCP: {result.message}{hint}")
-    nominal = result.trajectory
-    log.info(
-        "nominal: %s in %d iterations, %.3f s", result.status, len(result.history), result.solve_s
-    )
-    nominal.to_csv(tmp / "nominal.csv")
-    (tmp / "figures").mkdir()
-    plotting.nominal_figures(study.scenario, nominal, tmp / "figures")
-    ctx = StudyContext(
-        study=study,
-        nominal=nominal,
-        nominal_result=result,
-        engine=engine,
-        out_dir=tmp,
-        options=options,
-        resources=resources,
-    )
-    sections_manifest = {}
-    for key, cfg in study.sections.items():
+    with contextlib.ExitStack() as stack:
+        background = {
+            key: stack.enter_context(_Background(key, study, cfg))
+            for key, cfg in study.sections.items()
+            if _overlaps(study, key)
+        }
+        engine = ScpEngine(study.scenario, study.scp)
+        segment = nominal_segment(study.scenario)
         t0 = time.perf_counter()
-        entry = section_module(key).run(ctx, cfg)
-        sections_manifest[key] = {**(entry or {}), "wall_s": time.perf_counter() - t0}
+        engine.subproblem_for(segment)
+        build_s = time.perf_counter() - t0
+        result = engine.solve(segment)
+        result.history_frame().to_csv(tmp / "scp_history.csv", index=False, float_format="%.10g")
+        if not result.converged:
+            hint = obstacle_hint(study.scenario, study.scp.clearance_buffer)
+            raise StudyFailed(f"nominal SCP: {result.message}{hint}")
+        nominal = result.trajectory
+        log.info(
+            "nominal: %s in %d iterations, %.3f s",
+            result.status,
+            len(result.history),
+            result.solve_s,
+        )
+        nominal.to_csv(tmp / "nominal.csv")
+        (tmp / "figures").mkdir()
+        plotting.nominal_figures(study.scenario, nominal, tmp / "figures")
+        ctx = StudyContext(
+            study=study,
+            nominal=nominal,
+            nominal_result=result,
+            engine=engine,
+            out_dir=tmp,
+            options=options,
+            resources=resources,
+        )
+        order = [k for k in study.sections if k not in background] + list(background)
+        entries, said = {}, {}
+        for key in order:
+            t0 = time.perf_counter()
+            with _held(said.setdefault(key, [])):
+                if key in background:
+                    ctx.precomputed[key] = background[key].result(said[key])
+                entry = section_module(key).run(ctx, study.sections[key])
+            entries[key] = {**(entry or {}), "wall_s": time.perf_counter() - t0}
+    for key in study.sections:  # the sections' warnings in the study's order
+        for record in said.get(key, []):
+            _replay(record)
     iterations = len(result.history)
     return {
         "study": study.name,
@@ -411,9 +436,130 @@ def _write_results(study: Study, tmp: Path, options: RunOptions, resources: dict
             "per_iteration_s": result.solve_s / iterations,
             "metrics": plan_metrics(study.scenario, nominal).to_dict(),
         },
-        "sections": sections_manifest,
+        "sections": {key: entries[key] for key in study.sections},
         "wall_s": time.perf_counter() - t_start,
     }
+
+
+def _overlaps(study: Study, key: str) -> bool:
+    """Whether section `key` computes in another process: it has `precompute`, the study has
+    other sections, and there is a second core."""
+    from jaxscp.executor import cpu_count
+
+    has = hasattr(section_module(key), "precompute")
+    return has and len(study.sections) > 1 and cpu_count() > 1
+
+
+# A record held for replay: a Python warning, or a log record.
+Said = warnings.WarningMessage | logging.LogRecord
+
+
+class _Holder(logging.Handler):
+    def __init__(self, into: list[Said]):
+        super().__init__()
+        self.into = into
+
+    def emit(self, record: logging.LogRecord) -> None:
+        record.msg, record.args, record.exc_info = record.getMessage(), None, None
+        self.into.append(record)
+
+
+@contextlib.contextmanager
+def _held(into: list[Said], logs: bool = False):
+    """Python warnings of the block (with `logs`, jaxscp's log records too) appended to `into`
+    for replay instead of recorded or shown."""
+    own = logging.getLogger("jaxscp")
+    holder, propagate = _Holder(into), own.propagate
+    if logs:
+        own.addHandler(holder)
+        own.propagate = False
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                yield
+            finally:
+                into.extend(caught)
+    finally:
+        own.removeHandler(holder)
+        own.propagate = propagate
+
+
+def _replay(said: Said) -> None:
+    if isinstance(said, logging.LogRecord):
+        logging.getLogger(said.name).handle(said)
+    else:
+        warnings.warn_explicit(said.message, said.category, said.filename, said.lineno)
+
+
+def _precompute(key: str, study: Study, cfg: Any, jax_settings: dict, level: int) -> tuple:
+    """In the background process: section `key`'s `precompute`, in the settings of the study's
+    process; returns its value and what it warned and logged."""
+    import jax
+
+    for name, value in jax_settings.items():
+        jax.config.update(name, value)
+    logging.getLogger("jaxscp").setLevel(level)
+    said: list[Said] = []
+    with _held(said, logs=True):
+        value = section_module(key).precompute(study, cfg)
+    for w in said:  # warnings travel as their category and first line
+        if isinstance(w, warnings.WarningMessage):
+            w.message, w.source, w.file = w.category(_first_line(w.message)), None, None
+    return value, said
+
+
+def _first_line(message: Warning | str) -> str:
+    return (str(message).strip().splitlines() or [""])[0]
+
+
+JAX_SETTINGS = (
+    "jax_enable_x64",
+    "jax_compilation_cache_dir",
+    "jax_persistent_cache_min_compile_time_secs",
+)
+
+
+class _Background:
+    """`_precompute` for one section in a spawned process (JAX is not fork-safe), started on
+    entering; the process is stopped on leaving if it has not finished."""
+
+    def __init__(self, key: str, study: Study, cfg: Any):
+        self.key, self.study, self.cfg = key, study, cfg
+
+    def __enter__(self) -> _Background:
+        import jax
+
+        from jaxscp.executor import _sigint_ignored
+
+        settings = {name: getattr(jax.config, name) for name in JAX_SETTINGS}
+        level = logging.getLogger("jaxscp").getEffectiveLevel()
+        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        with _sigint_ignored():  # Ctrl-C reaches this process, which stops the worker
+            self._future = self._pool.submit(
+                _precompute, self.key, self.study, self.cfg, settings, level
+            )
+        return self
+
+    def result(self, said: list[Said]) -> Any:
+        """The section's precomputed value; its log records are handled now, its warnings go
+        to `said`."""
+        try:
+            value, records = self._future.result()
+        except BrokenProcessPool as err:
+            raise StudyFailed(f"{self.key}: the background process died ({err})") from None
+        for record in records:
+            if isinstance(record, logging.LogRecord):
+                _replay(record)
+            else:
+                said.append(record)
+        return value
+
+    def __exit__(self, *exc: object) -> None:
+        if not self._future.done():
+            for process in list(self._pool._processes.values()):
+                process.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def obstacle_hint(scenario: Scenario, margin: float) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -12,10 +13,11 @@ import pandas as pd
 from jaxscp.closed_loop import Flight, Strategy, constant_wind, fly
 from jaxscp.config import ConfigError, Scenario
 from jaxscp.lqr import tracking_gains
-from jaxscp.scp import HalfSpace
+from jaxscp.scp import HalfSpace, ScpEngine
 from jaxscp.simulate import substep_maps
 from jaxscp.strategies.feedback import Lqr, OpenLoop
 from jaxscp.strategies.replanning import RecedingScp, TrackingScp
+from jaxscp.trajectory import Trajectory
 
 log = logging.getLogger("jaxscp")
 
@@ -130,25 +132,72 @@ def flight_row(name: str, wind_label: str, flight: Flight, scenario: Scenario) -
     }
 
 
+def fly_all(ctx: Any, cfg: StrategiesConfig, gains: np.ndarray) -> dict[str, Flight]:
+    """The section's flights: the nominal in calm air, then every strategy through the wind
+    (`ctx` carries the study, its nominal and the SCP engine)."""
+    scenario = ctx.study.scenario
+    maps = substep_maps(scenario, cfg.n_substeps)
+    calm = constant_wind(scenario, np.zeros(3), cfg.n_substeps)
+    wind = constant_wind(scenario, np.asarray(cfg.wind), cfg.n_substeps)
+    flights = {"nominal": fly(OpenLoop(nominal=ctx.nominal), scenario, calm, maps)}
+    for name in cfg.names:
+        flights[name] = fly(build(name, ctx, cfg, gains), scenario, wind, maps)
+    return flights
+
+
+@dataclass(frozen=True, kw_only=True)
+class Flown:
+    """The flights `precompute` made, and the nominal they were flown about."""
+
+    nominal: Trajectory | None  # None: the nominal did not converge
+    flights: dict[str, Flight]
+
+
+def precompute(study: Any, cfg: StrategiesConfig) -> Flown:
+    """The section's flights from the study alone: the nominal solved afresh (the same solve
+    as the run's, in the same engine state), then `fly_all`. The study runs this in another
+    process while it works on the other sections."""
+    from jaxscp.planning import nominal_segment
+
+    engine = ScpEngine(study.scenario, study.scp)
+    result = engine.solve(nominal_segment(study.scenario))
+    if not result.converged:  # the run's own nominal solve reports it
+        return Flown(nominal=None, flights={})
+    ctx = SimpleNamespace(study=study, nominal=result.trajectory, engine=engine)
+    gains = tracking_gains(study.scenario, study.lqr)
+    return Flown(
+        nominal=result.trajectory,
+        flights=fly_all(ctx, cfg, gains),
+    )
+
+
+def _same_nominal(a: Trajectory | None, b: Trajectory) -> bool:
+    return a is not None and all(
+        np.array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f))) for f in "xut"
+    )
+
+
 def run(ctx: Any, cfg: StrategiesConfig) -> dict:
     from jaxscp.plotting import flights_figure
 
     scenario = ctx.study.scenario
-    maps = substep_maps(scenario, cfg.n_substeps)
     gains = tracking_gains(scenario, ctx.study.lqr)
     ctx.shared["lqr_gains"] = gains
     channel = scenario.wind_channel
     wind_label = "[" + " ".join(f"{w:g}" for w in cfg.wind) + f"] {channel}"
-    calm = constant_wind(scenario, np.zeros(3), cfg.n_substeps)
-    wind = constant_wind(scenario, np.asarray(cfg.wind), cfg.n_substeps)
 
+    flown = ctx.precomputed.get("strategies")
+    if flown is not None and _same_nominal(flown.nominal, ctx.nominal):
+        flights = flown.flights
+    else:
+        if flown is not None:
+            log.warning("strategies: flights made in another process dropped (other nominal)")
+        flights = fly_all(ctx, cfg, gains)
     folder = ctx.out_dir / "trajectories"
     folder.mkdir()
-    flights = {"nominal": fly(OpenLoop(nominal=ctx.nominal), scenario, calm, maps)}
     rows = [flight_row("nominal", "none", flights["nominal"], scenario)]
     for name in cfg.names:
-        flight = fly(build(name, ctx, cfg, gains), scenario, wind, maps)
-        flights[name] = flight
+        flight = flights[name]
         rows.append(flight_row(name, wind_label, flight, scenario))
         if flight.status != "ok":
             log.warning("%s: %s", name, flight.status)
