@@ -22,15 +22,22 @@ factorisation over the stages (9 x 9 blocks, unrolled into scalar operations tha
 across samples) replaces a dense one, for ADMM's x-update and for the active-set Newton polish
 alike. ADMM (relaxation alpha, per-block penalties rho) finds the active set, the safeguarded
 polish of `jaxscp.batched.qp` (two chains of Newton steps on the active-set model, each point
-scored by its optimality residuals, only a better one kept) brings the pair to 1e-9, and a pair
-still above tolerance after `retry_rounds` rounds of more ADMM iterations and polish fails the
-re-solve, as a solver failure does in the cvxpy engine.
+scored by its optimality residuals, only a better one kept) brings the pair to 1e-9. A round
+is `iterations` ADMM iterations and a polish; a pair still above tolerance after
+`retry_rounds` more rounds fails the re-solve, as a solver failure does in the cvxpy engine.
 
 Per node and sample the status is one of STATUSES: 'ok' (converged), 'virtual_control'
 (settled with virtual control), 'max_iterations', 'solver_failed' (a subproblem did not reach
 tolerance; the previous plan is flown) and 'infeasible' (the observed state lies outside the
 state box, where Clarabel reports infeasibility; the previous plan is flown). Horizons are
-padded to N stages, so one `lax.scan` runs over the nodes, vmapped over samples.
+padded to N stages, so every sample runs one program.
+
+Each flight is a state machine (`Machine`: node, SCP iteration, subproblem round) advanced one
+round per step of a single `lax.while_loop`, vmapped over samples. Samples need different
+numbers of SCP iterations and rounds at a node (a mean of 4 SCP iterations per node and a
+maximum of 20 over 32 paper winds); nested loops over nodes, iterations and rounds would make
+every sample wait for the slowest at every node, while the machine makes a chunk wait only for
+its slowest flight in total (110 rounds per flight on average, 197 at most).
 """
 
 from __future__ import annotations
@@ -68,8 +75,8 @@ class RecedingSettings:
     alpha: float = 1.6  # over-relaxation
     iterations: int = 40  # ADMM iterations per subproblem (warm-started)
     polish_steps: int = 6  # Newton steps per polish chain (two chains)
-    retry_rounds: int = 10
-    retry_iterations: int = 400  # (a slow ADMM tail: one WARC subproblem needed ~400)
+    retry_rounds: int = 100  # more rounds before a subproblem fails (one WARC subproblem
+    # needed ~400 iterations)
     sigma: float = 1.0e7  # augmented-Lagrangian penalty of the polish's equalities
     eps_abs: float = 1.0e-9
     eps_rel: float = 1.0e-9
@@ -512,16 +519,6 @@ def prox(plant: Plant, st: Stages, v: jax.Array) -> jax.Array:
 # ADMM and the safeguarded polish.
 
 
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
-class Pair:
-    """A primal-dual pair: the free part x (K, 9), row values z and multipliers y (K, m)."""
-
-    x: jax.Array
-    z: jax.Array
-    y: jax.Array
-
-
 def _score(plant: Plant, st: Stages, x: jax.Array, y: jax.Array, s: RecedingSettings):
     r = rows(st, x)
     prim = jnp.max(jnp.abs(r - prox(plant, st, r + y / plant.rho)))
@@ -643,9 +640,50 @@ def _polish(plant, st, x, y, s: RecedingSettings, best):
     return jax.lax.while_loop(pending, step, start)[3]
 
 
-def solve_qp(plant: Plant, st: Stages, start: Pair, s: RecedingSettings) -> tuple[Pair, jax.Array]:
-    """ADMM from `start`, the safeguarded polish, retries; the best pair and whether it is
-    within tolerance."""
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class RecedingFlights:
+    """Closed-loop flights of a batch of n samples over N intervals with S sub-steps."""
+
+    x: jax.Array  # (n, N + 1, 6), node states
+    u_start: jax.Array  # (n, N, 3), N, applied (saturated) ramp start
+    u_end: jax.Array  # (n, N, 3), N, applied ramp end
+    path: jax.Array  # (n, N * S + 1, 6), states at every sub-step boundary, the start included
+    saturated: jax.Array  # (n,), bool
+    status: jax.Array  # (n, N), int, index into STATUSES
+    iterations: jax.Array  # (n, N), SCP iterations per node
+    rounds: jax.Array  # (n, N), subproblem rounds (ADMM iterations and a polish) per node
+    plans: jax.Array | None  # (n, N, N + 1, 9), each node's plan (stage 0 = that node), padded
+
+    @property
+    def ok(self) -> jax.Array:
+        return jnp.all(self.status == OK, axis=-1)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Qp:
+    """ADMM state of one subproblem between rounds, and the best pair scored so far."""
+
+    z: jax.Array  # (K, m), row values
+    y: jax.Array  # (K, m), multipliers
+    best_x: jax.Array  # (K, 9), free part
+    best_y: jax.Array  # (K, m)
+    best_score: jax.Array  # (), optimality residual over tolerance (<= 1: solved)
+    rounds: jax.Array  # (), int, rounds run on this subproblem (0: not started)
+
+
+def _qp_start(plant: Plant, st: Stages, full_x: jax.Array, y: jax.Array, s) -> Qp:
+    """The subproblem's ADMM state warm-started from a plan (K, 9) and its multipliers."""
+    x0 = (full_x - st.s_fix) * st.free
+    z0 = prox(plant, st, rows(st, x0) + y / plant.rho)
+    score = _score(plant, st, x0, y, s)
+    return Qp(z=z0, y=y, best_x=x0, best_y=y, best_score=score, rounds=jnp.asarray(0))
+
+
+def qp_round(plant: Plant, st: Stages, qp: Qp, s: RecedingSettings) -> Qp:
+    """`s.iterations` ADMM iterations from the state, then the safeguarded polish of the
+    iterate; the best pair kept."""
     D, E = _dirichlet(st, *_assemble(st, jnp.broadcast_to(plant.rho, st.c.shape)))
     L, Wt = block_factor(D, E)
     rho = plant.rho
@@ -660,119 +698,132 @@ def solve_qp(plant: Plant, st: Stages, start: Pair, s: RecedingSettings) -> tupl
         z = prox(plant, st, r + y / rho)
         return z, y + rho * (r - z)
 
-    def round_(carry):
-        z, y, best, rounds = carry
-        n_iter = jnp.where(rounds == 0, s.iterations, s.retry_iterations)
-        z, y = jax.lax.fori_loop(0, n_iter, iterate, (z, y))
-        x = x_step(z, y)
-        best = _keep_better(best, x, y, _score(plant, st, x, y, s))
-        return z, y, _polish(plant, st, x, y, s, best), rounds + 1
-
-    def pending(carry):
-        _, _, best, rounds = carry
-        return (rounds == 0) | ((rounds <= s.retry_rounds) & (best[2] > 1.0))
-
-    x0 = start.x * st.free
-    y0 = start.y
-    z0 = prox(plant, st, rows(st, x0) + y0 / rho)
-    best = (x0, y0, _score(plant, st, x0, y0, s))
-    _, _, best, _ = jax.lax.while_loop(pending, round_, (z0, y0, best, jnp.asarray(0)))
-    x, y, score = best
-    # Box rows are unit rows on x: move x onto its bounds (by at most the primal tolerance).
-    x = jnp.clip(x, st.lo, st.hi) * st.free
-    return Pair(x=x, z=rows(st, x), y=y), score <= 1.0
+    z, y = jax.lax.fori_loop(0, s.iterations, iterate, (qp.z, qp.y))
+    x = x_step(z, y)
+    best = _keep_better((qp.best_x, qp.best_y, qp.best_score), x, y, _score(plant, st, x, y, s))
+    best_x, best_y, score = _polish(plant, st, x, y, s, best)
+    return Qp(z=z, y=y, best_x=best_x, best_y=best_y, best_score=score, rounds=qp.rounds + 1)
 
 
 # ----------------------------------------------------------------------------------------------
-# SCP at one node, and the closed loop.
+# The closed loop: one state machine per sample.
 
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
-class NodeResult:
-    plan: jax.Array  # (K, 9), the plan (stage 0 = this node); the reference if failed
-    pair: Pair  # the last subproblem's pair (warm start of the next node)
-    status: jax.Array  # (), int, index into STATUSES
-    iterations: jax.Array  # (), SCP iterations run
-    has_plan: jax.Array  # (), bool
+class Machine:
+    """One sample's flight between rounds: where it is (node k, SCP iteration, subproblem
+    round) and what it has flown."""
 
-
-def scp_node(
-    plant: Plant,
-    guess: jax.Array,
-    R: jax.Array,
-    x_obs: jax.Array,
-    z_off: jax.Array,
-    start: Pair,
-    s: RecedingSettings,
-) -> NodeResult:
-    """SCP over R intervals from x_obs, from the guess (K, 9) (its U_0 the fixed first force),
-    to the stopping test of `jaxscp.scp.converged` (one sample)."""
-    K = guess.shape[0]
-    active = (jnp.arange(K) <= R)[:, None]
-    interval = jnp.arange(K) < R
-
-    def body(carry):
-        it, ref, full_x, y, fuel_prev, _, _, _ = carry
-        st = build_stages(plant, ref, R, x_obs, z_off)
-        start = Pair(x=(full_x - st.s_fix) * st.free, z=jnp.zeros_like(y), y=y)
-        pair, ok = solve_qp(plant, st, start, s)
-        new = pair.x + st.s_fix
-        step = jnp.max(jnp.where(active, jnp.abs(new - ref), 0.0))
-        virtual = jnp.sum(jnp.abs(_blocks(plant, rows(st, pair.x))["dyn"]))
-        fuel = jnp.sum(jnp.linalg.norm(new[:, NX:], axis=-1) * interval)
-        change = jnp.abs(fuel_prev - fuel) / jnp.maximum(jnp.abs(fuel), 1e-12)
-        conv = (virtual <= plant.tol_virtual) & (
-            (step <= plant.tol_step) | ((it >= 1) & (change <= plant.tol_cost))
-        )
-        settled = step <= plant.tol_step
-        status = jnp.where(conv, OK, jnp.where(settled, VIRTUAL, MAX_ITER))
-        status = jnp.where(ok, status, FAILED)
-        return it + 1, jnp.where(ok, new, ref), new, pair.y, fuel, status, conv | settled, ~ok
-
-    def pending(carry):
-        it, *_, done, failed = carry
-        return (it < plant.max_iterations) & ~done & ~failed
-
-    nan = jnp.asarray(jnp.nan, guess.dtype)
-    init = (jnp.asarray(0), guess, start.x, start.y, nan, jnp.asarray(MAX_ITER), False, False)
-    it, plan, full_x, y, _, status, _, failed = jax.lax.while_loop(pending, body, init)
-    pair = Pair(x=full_x, z=jnp.zeros_like(y), y=y)
-    infeasible = ~jnp.all(
-        (x_obs >= plant.lo[:NX] - s.feas_tol) & (x_obs <= plant.hi[:NX] + s.feas_tol)
-    )
-    status = jnp.where(infeasible, INFEASIBLE, status)
-    has_plan = ~failed & ~infeasible
-    return NodeResult(
-        plan=jnp.where(has_plan, plan, guess),
-        pair=pair,
-        status=status,
-        iterations=it,
-        has_plan=has_plan,
-    )
-
-
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
-class RecedingFlights:
-    """Closed-loop flights of a batch of n samples over N intervals with S sub-steps."""
-
-    x: jax.Array  # (n, N + 1, 6), node states
-    u_start: jax.Array  # (n, N, 3), N, applied (saturated) ramp start
-    u_end: jax.Array  # (n, N, 3), N, applied ramp end
-    path: jax.Array  # (n, N * S + 1, 6), states at every sub-step boundary, the start included
-    saturated: jax.Array  # (n,), bool
-    status: jax.Array  # (n, N), int, index into STATUSES
-    iterations: jax.Array  # (n, N), SCP iterations per node
-    plans: jax.Array | None  # (n, N, N + 1, 9), each node's plan (stage 0 = that node), padded
-
-    @property
-    def ok(self) -> jax.Array:
-        return jnp.all(self.status == OK, axis=-1)
+    k: jax.Array  # (), int, the node being solved (N: landed)
+    x: jax.Array  # (6,), the observed state at node k
+    plan: jax.Array  # (K, 9), the previous node's plan shifted one stage (flown on failure)
+    correction: jax.Array  # (6,), the WARC correction (0 without WARC)
+    it: jax.Array  # (), int, SCP iterations done at node k
+    ref: jax.Array  # (K, 9), the reference the subproblem is linearised about
+    full_x: jax.Array  # (K, 9), the last subproblem's plan (the warm start)
+    y: jax.Array  # (K, m), its multipliers
+    fuel_prev: jax.Array  # (), N s, the last iterate's fuel
+    status: jax.Array  # (), int, the last iterate's status
+    qp: Qp
+    u_start: jax.Array  # (N, 3), N, applied ramp start per node
+    u_end: jax.Array  # (N, 3)
+    saturated: jax.Array  # (N,), bool
+    states: jax.Array  # (N, S, 6), states at the ends of the sub-steps
+    statuses: jax.Array  # (N,), int, per node
+    iterations: jax.Array  # (N,), int, SCP iterations per node
+    rounds: jax.Array  # (N,), int, subproblem rounds per node (so far, at node k)
+    plans: jax.Array  # (N, K, 9), each node's flown plan (size 0 when not kept)
 
 
 def _shift(a: jax.Array) -> jax.Array:
     return jnp.concatenate([a[1:], a[-1:]])
+
+
+def _select(flag: jax.Array, a, b):
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(flag, u, v), a, b)
+
+
+def _at_node(plant: Plant, c: Machine, x: jax.Array, plan: jax.Array, correction: jax.Array):
+    """`c` at the start of a node: observed state x, fallback plan, WARC correction."""
+    correction = correction + plant.warc * (x - plan[0, :NX])
+    return dataclasses.replace(
+        c,
+        x=x,
+        plan=plan,
+        correction=correction,
+        it=jnp.asarray(0),
+        ref=plan.at[0, :NX].set(x),
+        fuel_prev=jnp.asarray(jnp.nan, x.dtype),
+        status=jnp.asarray(MAX_ITER),
+        qp=dataclasses.replace(c.qp, rounds=jnp.asarray(0)),
+    )
+
+
+def _round(plant: Plant, wind: jax.Array, maps: SubstepMaps, s: RecedingSettings, c: Machine):
+    """One subproblem round of one sample; where it closes an SCP iteration, the convergence
+    test of `jaxscp.scp.converged`; where that ends the node, the interval flown."""
+    N = wind.shape[0]
+    K = N + 1
+    R = N - c.k
+    st = build_stages(plant, c.ref, R, c.x, c.correction)
+    qp = _select(c.qp.rounds == 0, _qp_start(plant, st, c.full_x, c.y, s), c.qp)
+    qp = qp_round(plant, st, qp, s)
+    ok = qp.best_score <= 1.0
+    qp_done = ok | (qp.rounds > s.retry_rounds)
+
+    # Box rows are unit rows on x: move x onto its bounds (by at most the primal tolerance).
+    new = jnp.clip(qp.best_x, st.lo, st.hi) * st.free + st.s_fix
+    active = (jnp.arange(K) <= R)[:, None]
+    step = jnp.max(jnp.where(active, jnp.abs(new - c.ref), 0.0))
+    virtual = jnp.sum(jnp.abs(_blocks(plant, rows(st, new - st.s_fix))["dyn"]))
+    fuel = jnp.sum(jnp.linalg.norm(new[:, NX:], axis=-1) * (jnp.arange(K) < R))
+    change = jnp.abs(c.fuel_prev - fuel) / jnp.maximum(jnp.abs(fuel), 1e-12)
+    conv = (virtual <= plant.tol_virtual) & (
+        (step <= plant.tol_step) | ((c.it >= 1) & (change <= plant.tol_cost))
+    )
+    settled = step <= plant.tol_step
+    status = jnp.where(ok, jnp.where(conv, OK, jnp.where(settled, VIRTUAL, MAX_ITER)), FAILED)
+    it = c.it + 1
+    node_done = qp_done & (conv | settled | ~ok | (it >= plant.max_iterations))
+    iterated = dataclasses.replace(
+        c,
+        it=it,
+        ref=jnp.where(ok, new, c.ref),
+        full_x=new,
+        y=qp.best_y,
+        fuel_prev=fuel,
+        status=status,
+        qp=dataclasses.replace(qp, rounds=jnp.asarray(0)),
+    )
+    nxt = _select(qp_done, iterated, dataclasses.replace(c, qp=qp))
+    nxt = dataclasses.replace(nxt, rounds=nxt.rounds + (jnp.arange(N) == c.k))
+
+    # The node's end: fly its plan (the previous one where none), move on to node k + 1.
+    infeasible = ~jnp.all((c.x >= plant.lo[:NX] - s.feas_tol) & (c.x <= plant.hi[:NX] + s.feas_tol))
+    has_plan = ok & ~infeasible
+    flown = jnp.where(has_plan, new, c.plan)
+    u_a, sat_a = saturate(flown[0, NX:], maps)
+    u_b, sat_b = saturate(flown[1, NX:], maps)
+    w = jax.lax.dynamic_index_in_dim(wind, jnp.minimum(c.k, N - 1), keepdims=False)
+    states = propagate_interval(c.x, u_a, u_b, w, maps)
+    here = jnp.arange(N) == c.k
+    put = lambda rec, v: jnp.where(here.reshape(-1, *[1] * v.ndim), v[None], rec)  # noqa: E731
+    landed = dataclasses.replace(
+        nxt,
+        k=c.k + 1,
+        full_x=_shift(new),
+        y=_shift(qp.best_y).at[-1].set(0.0),
+        u_start=put(c.u_start, u_a),
+        u_end=put(c.u_end, u_b),
+        saturated=put(c.saturated, sat_a | sat_b),
+        states=put(c.states, states),
+        statuses=put(c.statuses, jnp.where(infeasible, INFEASIBLE, status)),
+        iterations=put(c.iterations, it),
+        plans=put(c.plans, flown) if c.plans.shape[0] else c.plans,
+    )
+    landed = _at_node(plant, landed, states[-1], _shift(flown), c.correction)
+    return _select(c.k < N, _select(node_done, landed, nxt), c)
 
 
 def fly_one(
@@ -782,45 +833,56 @@ def fly_one(
     wind: jax.Array,
     maps: SubstepMaps,
     s: RecedingSettings,
-):
-    """One sample's flight through wind (N, S, 3); nominal (N + 1, 9) the plan at node 0."""
-    N = wind.shape[0]
-    K = N + 1
-    m = plant.rho.shape[0]
+    keep_plans: bool = False,
+) -> RecedingFlights:
+    """One sample's flight through wind (N, S, 3); nominal (N + 1, 9) the plan at node 0.
 
-    def body(carry, xs):
-        x, plan, pair, correction = carry
-        k, w = xs
-        R = N - k
-        correction = correction + plant.warc * (x - plan[0, :NX])  # stays 0 without WARC
-        z_off = correction
-        guess = plan.at[0, :NX].set(x)
-        res = scp_node(plant, guess, R, x, z_off, pair, s)
-        flown = jnp.where(res.has_plan, res.plan, plan)
-        u_a, sat_a = saturate(flown[0, NX:], maps)
-        u_b, sat_b = saturate(flown[1, NX:], maps)
-        states = propagate_interval(x, u_a, u_b, w, maps)
-        nxt_pair = Pair(
-            x=_shift(res.pair.x), z=_shift(res.pair.z), y=_shift(res.pair.y).at[-1].set(0.0)
-        )
-        carry = (states[-1], _shift(flown), nxt_pair, correction)
-        return carry, (u_a, u_b, sat_a | sat_b, states, res.status, res.iterations, flown)
-
-    start = Pair(x=nominal, z=jnp.zeros((K, m)), y=jnp.zeros((K, m)))
-    carry = (x0, nominal, start, jnp.zeros(NX))
-    _, (u_a, u_b, sat, states, status, iters, plans) = jax.lax.scan(
-        body, carry, (jnp.arange(N), wind)
+    The flight is a state machine advanced one subproblem round at a time, so that under vmap
+    a sample that needs more SCP iterations or ADMM rounds at one node holds up the others
+    only by its total over the flight, not by the slowest sample's count at every node."""
+    N, S = wind.shape[0], maps.n_substeps
+    K, m = N + 1, plant.rho.shape[0]
+    zeros_qp = Qp(
+        z=jnp.zeros((K, m)),
+        y=jnp.zeros((K, m)),
+        best_x=jnp.zeros((K, NS)),
+        best_y=jnp.zeros((K, m)),
+        best_score=jnp.asarray(jnp.inf),
+        rounds=jnp.asarray(0),
     )
-    S = states.shape[1]
+    start = Machine(
+        k=jnp.asarray(0),
+        x=x0,
+        plan=nominal,
+        correction=jnp.zeros(NX),
+        it=jnp.asarray(0),
+        ref=nominal,
+        full_x=nominal,
+        y=jnp.zeros((K, m)),
+        fuel_prev=jnp.asarray(jnp.nan),
+        status=jnp.asarray(MAX_ITER),
+        qp=zeros_qp,
+        u_start=jnp.zeros((N, NU)),
+        u_end=jnp.zeros((N, NU)),
+        saturated=jnp.zeros(N, bool),
+        states=jnp.zeros((N, S, NX)),
+        statuses=jnp.zeros(N, int),
+        iterations=jnp.zeros(N, int),
+        rounds=jnp.zeros(N, int),
+        plans=jnp.zeros((N if keep_plans else 0, K, NS)),
+    )
+    start = _at_node(plant, start, x0, nominal, start.correction)
+    end = jax.lax.while_loop(lambda c: c.k < N, partial(_round, plant, wind, maps, s), start)
     return RecedingFlights(
-        x=jnp.concatenate([x0[None], states[:, -1]]),
-        u_start=u_a,
-        u_end=u_b,
-        path=jnp.concatenate([x0[None], states.reshape(N * S, -1)]),
-        saturated=jnp.any(sat),
-        status=status,
-        iterations=iters,
-        plans=plans,
+        x=jnp.concatenate([x0[None], end.states[:, -1]]),
+        u_start=end.u_start,
+        u_end=end.u_end,
+        path=jnp.concatenate([x0[None], end.states.reshape(N * S, -1)]),
+        saturated=jnp.any(end.saturated),
+        status=end.statuses,
+        iterations=end.iterations,
+        rounds=end.rounds,
+        plans=end.plans if keep_plans else None,
     )
 
 
@@ -833,10 +895,9 @@ def _fly_chunked(plant, nominal, x0, wind, maps, settings, keep_plans):
     w_all = jnp.concatenate([wind, jnp.broadcast_to(wind[-1:], (pad, *wind.shape[1:]))])
 
     def one(w_c):
-        out = jax.vmap(fly_one, in_axes=(None, None, None, 0, None, None))(
-            plant, nominal, x0, w_c, maps, settings
+        return jax.vmap(fly_one, in_axes=(None, None, None, 0, None, None, None))(
+            plant, nominal, x0, w_c, maps, settings, keep_plans
         )
-        return out if keep_plans else dataclasses.replace(out, plans=None)
 
     out = jax.lax.map(one, w_all.reshape(-1, size, *wind.shape[1:]))
     return jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:])[:n], out)
