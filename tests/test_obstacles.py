@@ -155,34 +155,76 @@ def test_scp_plans_around_pillars_and_metrics_agree(pillar_plan):
     assert not metrics.collided and metrics.node_violation == 0.0
 
 
-def test_monte_carlo_kernel_clearance_on_a_pillar_scenario(pillar_plan):
-    """The generic (cylinder) path of the vmapped kernel: its path clearance is the minimum of
-    the hand formula over the recorded sub-step states; exact verdicts are refused."""
+@pytest.fixture(scope="module")
+def pillar_flights(pillar_plan):
     from jaxscp.lqr import LqrConfig, tracking_gains
     from jaxscp.montecarlo import rollout
     from jaxscp.wind import WindSpec, sample_wind
 
     scenario, nominal = pillar_plan
-    S = 8
+    S, n = 8, 6
     plant = rollout.make_plant(scenario, S, (1,))
     ref = rollout.reference(scenario, nominal.x, nominal.u)
     src = rollout.PolicySource(scenario=scenario, lqr_gains=tracking_gains(scenario, LqrConfig()))
-    policy = rollout.POLICIES["lqr"](src, jnp.float64)
     spec = WindSpec(w_max=1.0, axes=(1,), n_intervals=scenario.n_intervals, n_substeps=S, dt=0.4)
-    wind = sample_wind(jax.random.key(1), jnp.arange(6), "piecewise_interval", spec)
-    eta = jnp.zeros((6, 6))
-    m, rec = rollout.fly_batch(plant, ref, policy, wind, eta, record=True)
-    states = np.asarray(rec["states"]).reshape(6, -1, 6)
-    start = np.broadcast_to(np.asarray(nominal.x)[0, :3], (6, 1, 3))
+    return dict(
+        scenario=scenario,
+        nominal=nominal,
+        S=S,
+        n=n,
+        plant=plant,
+        ref=ref,
+        policy=rollout.POLICIES["lqr"](src, jnp.float64),
+        wind=sample_wind(jax.random.key(1), jnp.arange(n), "piecewise_interval", spec),
+        eta=jnp.zeros((n, 6)),
+    )
+
+
+def test_monte_carlo_kernel_clearance_on_a_pillar_scenario(pillar_flights):
+    """The generic (cylinder) path of the vmapped kernel: its path clearance is the minimum of
+    the hand formula over the recorded sub-step states."""
+    from jaxscp.montecarlo import rollout
+
+    F = pillar_flights
+    S, n = F["S"], F["n"]
+    m, rec = rollout.fly_batch(F["plant"], F["ref"], F["policy"], F["wind"], F["eta"], record=True)
+    states = np.asarray(rec["states"]).reshape(n, -1, 6)
+    start = np.broadcast_to(np.asarray(F["nominal"].x)[0, :3], (n, 1, 3))
     path = np.concatenate([start, states[..., :3]], axis=1)
     want = [independent_clearance(p).min() for p in path]
     np.testing.assert_allclose(np.asarray(m.min_clearance_path), want, atol=1e-12)
     nodes = np.concatenate([start, states[:, S - 1 :: S, :3]], axis=1)
     node_want = [independent_clearance(p).min() for p in nodes]
     np.testing.assert_allclose(np.asarray(m.min_clearance_node), node_want, atol=1e-12)
-    with pytest.raises(ConfigError, match="exactness: 'verdicts'.*cylinder"):
+
+
+def test_exact_verdicts_on_a_pillar_scenario_against_dense_sampling(pillar_flights):
+    """Bounded mode's lower bound and the host's branch and bound against the hand formula on
+    every sub-step cubic sampled at 2,001 points; the in-kernel refinement is refused."""
+    from jaxscp.montecarlo import exact, rollout
+
+    F = pillar_flights
+    args = (F["plant"], F["ref"], F["policy"], F["wind"], F["eta"])
+    sampled, rec = rollout.fly_batch(*args, record=True)
+    _, lower = rollout.fly_batch_bounded(*args)
+    clear = rollout.exact_path_clearance(*args)
+    start = np.asarray(F["nominal"].x)[0] + np.asarray(F["eta"])
+    cubics = exact.path_cubics(
+        F["plant"],
+        start,
+        *(np.asarray(rec[k]) for k in ("states", "u_start", "u_end")),
+        np.asarray(F["wind"]),
+    )
+    s = np.linspace(0.0, 1.0, 2001)
+    p = np.einsum("nksam,tm->nksta", cubics, s[:, None] ** np.arange(4))
+    dense = independent_clearance(p.reshape(-1, 3)).reshape(F["n"], -1).min(axis=1)
+    assert np.all(clear <= dense + 1e-12)  # attained on the path
+    assert np.all(clear >= dense - 1e-6)  # and as low as the dense minimum
+    assert np.all(np.asarray(lower) <= clear + 1e-12)
+    assert np.all(clear <= np.asarray(sampled.min_clearance_path) + 1e-12)
+    with pytest.raises(ConfigError, match="exactness: 'all'.*cylinder"):
         rollout.fly_samples(
-            plant, {"lqr": (ref, policy, False)}, lambda i: (wind, eta), 0, 6, 6, "verdicts"
+            F["plant"], {"lqr": (F["ref"], F["policy"], False)}, None, 0, 6, 6, "all"
         )
 
 

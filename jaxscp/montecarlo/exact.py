@@ -41,6 +41,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxscp.obstacles import Cylinder
+
 if TYPE_CHECKING:  # the rollout module imports this one
     from jaxscp.montecarlo.rollout import Plant, Reference
 
@@ -52,16 +54,16 @@ TINY = 1e-30  # guards divisions, representable in float32
 
 
 def no_exact_cylinders(exactness: str) -> str:
-    """The one-line refusal of exact or bounded verdicts for a scenario with a cylinder."""
+    """The one-line refusal of the in-kernel exact clearance for a scenario with a cylinder."""
     return (
-        f"exactness: {exactness!r} verdicts minimise the distance to sphere centres; the "
-        "scenario has a cylinder: use exactness = 'sampled' (clearance at the sub-step ends)"
+        f"exactness: {exactness!r} refines the clearance to sphere centres inside the kernel; "
+        "the scenario has a cylinder: use exactness = 'verdicts' or 'sampled'"
     )
 
 
 def _spheres_only(ref: Reference, what: str) -> None:
     if ref.cylinders:
-        raise ValueError(f"{what}: {no_exact_cylinders('exact')}")
+        raise ValueError(f"{what}: {no_exact_cylinders('all')}")
 
 
 def exact_tol(dtype: Any) -> float:
@@ -195,7 +197,6 @@ def sampled_bound(
     """A certified lower bound of a flight's continuous path clearance from its sampled minimum
     squared distance per sphere, its largest force (N), its path speed bound (m/s) and its
     largest |w| (force wind): |p''| <= |u|max / m + |g| + |w| (force)."""
-    _spheres_only(ref, "sampled_bound")
     form = polynomial_form(plant)
     h = form["h"]
     gravity = math.sqrt(sum((zv / h) ** 2 for zv in plant.zv))
@@ -439,7 +440,6 @@ def exact_clearance(plant: Plant, ref: Reference, cubics: np.ndarray) -> np.ndar
     """The exact minimum path clearance (n,) of flights given as sub-step cubics
     (n, N, S, 3, 4): per sphere, every sub-step whose lower bound lies below the best value
     found so far is minimised exactly."""
-    _spheres_only(ref, "exact_clearance")
     n = cubics.shape[0]
     best = np.full(n, np.inf)
     lows, centers = [], [np.asarray(c, float) for c in ref.centers]
@@ -493,8 +493,8 @@ def reexamine(
     (n, 6)), re-flown by `fly_recorded(wind, eta0)` with their sub-step states recorded (the
     batch padded to one of few sizes, so few shapes compile): every sub-step minimised as in
     the kernel's window, and the flights that leaves uncertified by the roots of D'
-    (`exact_clearance`). float64 whatever the flights' dtype."""
-    _spheres_only(ref, "reexamine")
+    (`exact_clearance`); the cylinders by `cylinder_clearance`. float64 whatever the flights'
+    dtype."""
     wind, eta0 = np.asarray(wind), np.asarray(eta0)
     n = len(wind)
     pad = padding(n, smallest=8)
@@ -502,6 +502,9 @@ def reexamine(
     states, us, ue = (np.asarray(rec[k]).astype(float) for k in ("states", "u_start", "u_end"))
     start = np.asarray(ref.x_nom[0], float) + eta0[pad].astype(float)
     cubics = path_cubics(plant, start, states, us, ue, wind[pad].astype(float))
+    cylinders = [cylinder_clearance(cubics[:n], c, exact_tol(np.float64)) for c in ref.cylinders]
+    if not ref.centers:
+        return functools.reduce(np.minimum, cylinders, np.full(n, np.inf))
     upper, lower = _minimise_path(
         jnp.asarray(cubics), jnp.asarray(ref.centers, float), jnp.asarray(ref.radii, float)
     )
@@ -511,4 +514,74 @@ def reexamine(
         upper[uncertified] = np.minimum(
             upper[uncertified], exact_clearance(plant, ref, cubics[uncertified])
         )
-    return upper
+    return functools.reduce(np.minimum, cylinders, upper)
+
+
+def second_order(r: np.ndarray, value: np.ndarray, slope: np.ndarray, curvature: np.ndarray):
+    """Lower bound of a function on [m - r, m + r] from its value and slope at m and a bound on
+    the magnitude of its second derivative there."""
+    return value - np.abs(slope) * r - curvature * r**2 / 2.0
+
+
+def cylinder_clearance(cubics: np.ndarray, cylinder: Cylinder, tol: float) -> np.ndarray:
+    """The minimum signed distance (n,) to `cylinder` over the continuous path of flights given
+    as sub-step cubics (n, N, S, 3, 4), attained on the path and within `tol` of the minimum.
+
+    Branch and bound on each sub-step's normalised time: an interval of half-width r about s_m
+    is dropped once a lower bound of f = sd(p(s)) on it exceeds the best value less `tol`. The
+    bounds, each valid on its own: f(s_m) - V r (V >= |p'| there, sd is 1-Lipschitz); where
+    that is positive, f(s_m) - |f'(s_m)| r - K r^2 / 2 with K = V^2 / d + A >= |f''| (outside
+    a convex set the distance's Hessian is at most 1 / d, A >= |p''|); and the same second-
+    order bounds of the side distance rho - R and the cap distances z - z_max, z_min - z,
+    which sd is never below (they hold inside, where a flight's minimum lies if it collides)."""
+    n = cubics.shape[0]
+    q = cubics.reshape(-1, 3, 4)
+    owner = np.repeat(np.arange(n), len(q) // max(n, 1))
+    best = np.full(n, np.inf)
+    ends = [cylinder.signed_distance(q[..., 0]), cylinder.signed_distance(np.sum(q, axis=-1))]
+    np.minimum.at(best, owner, np.minimum(*ends))
+    z_lo, z_hi = cylinder.z_range
+    center = np.asarray(cylinder.center)
+    idx, lo, hi = np.arange(len(q)), np.zeros(len(q)), np.ones(len(q))
+    for _ in range(200):  # halves the intervals: 200 levels is far below float resolution
+        if not len(idx):
+            break
+        mid, r = (lo + hi) / 2.0, (hi - lo) / 2.0
+        a, s, rr = q[idx], mid[:, None], r[:, None]
+        p = a[..., 0] + s * (a[..., 1] + s * (a[..., 2] + s * a[..., 3]))
+        v = a[..., 1] + s * (2.0 * a[..., 2] + 3.0 * s * a[..., 3])
+        acc = 2.0 * a[..., 2] + 6.0 * s * a[..., 3]
+        third = np.abs(a[..., 3])
+        v_max = np.abs(v) + np.abs(acc) * rr + 3.0 * third * rr**2  # per axis, on the interval
+        a_max = np.abs(acc) + 6.0 * third * rr
+        f = cylinder.signed_distance(p)
+        np.minimum.at(best, owner[idx], f)
+
+        V, A = np.linalg.norm(v_max, axis=1), np.linalg.norm(a_max, axis=1)
+        low = f - V * r
+        slope = np.sum(cylinder.normal(p) * v, axis=1)
+        positive = low > 0
+        d = np.where(positive, low, 1.0)
+        low = np.where(positive, np.maximum(low, second_order(r, f, slope, V**2 / d + A)), low)
+        radial = p[:, :2] - center
+        rho = np.linalg.norm(radial, axis=1)
+        V_xy, A_xy = np.linalg.norm(v_max[:, :2], axis=1), np.linalg.norm(a_max[:, :2], axis=1)
+        rho_low = rho - V_xy * r
+        away = rho_low > 0  # off the axis on the whole interval: rho is smooth there
+        e_r = radial / np.where(rho > 0, rho, 1.0)[:, None]
+        side = second_order(
+            r,
+            rho - cylinder.radius,
+            np.sum(e_r * v[:, :2], axis=1),
+            V_xy**2 / np.where(away, rho_low, 1.0) + A_xy,
+        )
+        low = np.where(away, np.maximum(low, side), low)
+        if np.isfinite(z_hi):
+            low = np.maximum(low, second_order(r, p[:, 2] - z_hi, v[:, 2], a_max[:, 2]))
+        if np.isfinite(z_lo):
+            low = np.maximum(low, second_order(r, z_lo - p[:, 2], v[:, 2], a_max[:, 2]))
+        keep = low < best[owner[idx]] - tol
+        idx, lo, hi, mid = idx[keep], lo[keep], hi[keep], mid[keep]
+        idx = np.concatenate([idx, idx])
+        lo, hi = np.concatenate([lo, mid]), np.concatenate([mid, hi])
+    return best

@@ -418,11 +418,11 @@ def fly_exact(
 def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
     """`fly` (mode "sampled"), `fly_bounded` ("bounded") or `fly_exact` ("exact")."""
     J, C = len(ref.radii), len(ref.cylinders)  # spheres; cylinders (a generic path)
-    if C and mode != "sampled":
-        raise ConfigError(no_exact_cylinders(mode))
+    if C and mode == "exact":  # the in-kernel refinement minimises sphere distances
+        raise ConfigError(no_exact_cylinders("all"))
     stepped = isinstance(policy, ControllerPolicy)  # a Controller, its memory carried
     refine = mode == "exact" and J > 0  # nothing to refine without obstacles
-    bounded = mode == "bounded" and J > 0
+    bounded = mode == "bounded" and J + C > 0
     form = exact_clearance.polynomial_form(plant) if refine or bounded else {}
     b = ()  # one sample: scalar carries
     dtype = wind.dtype
@@ -618,7 +618,7 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
         path_clear = jnp.minimum(path_clear, node_clear)
     else:
         node_clear = path_clear = jnp.full(b, jnp.inf, dtype)
-    if bounded:
+    if bounded and J:
         lower = exact_clearance.sampled_bound(
             plant,
             ref,
@@ -627,6 +627,9 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
             carry["path_speed"],
             carry.get("wind_max", zero),
         )
+    if bounded and C:  # sd is 1-Lipschitz: between sub-step ends it dips at most speed * h / 2
+        dip = carry["path_speed"] * (plant.dt / plant.n_substeps / 2.0)
+        lower = jnp.minimum(lower, functools.reduce(jnp.minimum, carry["path_gap"]) - dip)
     metrics = SampleMetrics(
         fuel=carry["fuel"],
         fuel_integral=carry["fuel_integral"],
@@ -886,6 +889,12 @@ def exact_path_clearance(
     n = len(wind)
     if n == 0:
         return np.zeros(0)
+    if ref.cylinders:  # no in-kernel refinement: every flight minimised on the host
+
+        def recorded(w, e):
+            return fly_batch(plant, ref, policy, w, e, with_ratio, record=True)
+
+        return exact_clearance.reexamine(plant, ref, wind, eta0, recorded)
     pad = exact_clearance.padding(n)
     w, e = jnp.asarray(wind[pad]), jnp.asarray(eta0[pad])
     metrics, lower = fly_batch_exact(plant, ref, policy, w, e, with_ratio)
@@ -995,7 +1004,7 @@ def fly_samples(
             f"exactness: {exactness!r} verdicts need the path's cubic form, which drag does not "
             "have; use exactness = 'sampled' (clearance at the sub-step ends)"
         )
-    if exactness != "sampled" and any(ref.cylinders for ref, _, _ in flights.values()):
+    if exactness == "all" and any(ref.cylinders for ref, _, _ in flights.values()):
         raise ConfigError(no_exact_cylinders(exactness))
     n = stop - start
     parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in flights}
