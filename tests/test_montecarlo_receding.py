@@ -167,8 +167,11 @@ def test_a_flight_does_not_depend_on_the_flights_before_it(small):
     assert last.statuses == fresh.statuses
 
 
-def test_every_executor_gives_the_same_table(small, pool, dask_executor, tmp_path):
-    cfg = mc_config(strategies=["receding_scp"], receding_samples=10, samples=10)
+def test_every_executor_gives_the_same_table(small, pool, dask_executor, tmp_path, monkeypatch):
+    # tasks of 2 flights: 4 samples per class make two tasks per class, as 16 would at the
+    # default 8, so each executor orders tasks within and across classes
+    monkeypatch.setattr(receding, "TASK_SAMPLES", 2)
+    cfg = mc_config(strategies=["receding_scp"], receding_samples=4, samples=4)
     files = {}
     for name, ex in (("in_process", None), ("pool", pool), ("dask", dask_executor)):
         entry, _, samples = run_section(small, tmp_path / name, cfg, ex)
@@ -178,7 +181,7 @@ def test_every_executor_gives_the_same_table(small, pool, dask_executor, tmp_pat
         files[name] = [(tmp_path / name / f).read_bytes() for f in ("summary.csv", "samples.csv")]
     assert files["pool"] == files["in_process"]
     assert files["dask"] == files["in_process"]
-    assert len(samples) == 20 and samples["fuel"].nunique() >= 10  # two tasks per class
+    assert len(samples) == 8 and samples["fuel"].nunique() >= 4  # two tasks per class
 
 
 def test_section_rows_and_solver_columns(small, tmp_path):

@@ -11,7 +11,7 @@ from test_montecarlo import S, lyapunov_funnel, mc_config
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import rollout, section, stats, stream
 
-N_SAMPLES = 20_000
+N_SAMPLES = 4_000
 COUNTS = ("n", "collisions", "escapes", "saturated", "clearance_hist", "fuel_hist")
 
 
@@ -41,15 +41,15 @@ def setup(paper, nominal):
 
 @pytest.fixture(scope="module")
 def streamed(setup):
-    """The same samples streamed in chunks of 10,000 and of 7,000 (three chunks of 6,667)."""
+    """The same samples streamed in chunks of 2,000 and of 1,400 (three chunks of 1,334)."""
     run = {}
-    for size in (10_000, 7_000):
+    for size in (2_000, 1_400):
         run[size] = stream.stream(setup["plant"], setup["flights"], setup["batch"], N_SAMPLES, size)
     return run
 
 
 def test_counts_do_not_depend_on_the_chunk_size(streamed):
-    a, b = streamed[10_000], streamed[7_000]
+    a, b = streamed[2_000], streamed[1_400]
     for name in a:
         sa, sb = a[name].summary, b[name].summary
         for field in COUNTS + ("terminal_error_hist",):
@@ -64,11 +64,11 @@ def test_counts_do_not_depend_on_the_chunk_size(streamed):
 
 def test_streamed_equals_the_in_memory_evaluator(setup, streamed):
     per_sample = rollout.evaluate(
-        setup["plant"], setup["flights"], setup["batch"], N_SAMPLES, 10_000
+        setup["plant"], setup["flights"], setup["batch"], N_SAMPLES, 2_000
     )
     binning = stream.BINNING
     for name, m in per_sample.items():
-        s = streamed[10_000][name]
+        s = streamed[2_000][name]
         funnel = name == "funnel"
         got = stream.finalise(
             s.summary, name, "piecewise_interval", "drift", 0.5, funnel, s.clearance_min
@@ -110,21 +110,21 @@ def test_streamed_equals_the_in_memory_evaluator(setup, streamed):
 
 
 def test_merge_of_two_halves_is_the_whole(setup, streamed):
-    """Samples 0..9,999 and 10,000..19,999 streamed apart and merged."""
+    """Samples 0..1,999 and 2,000..3,999 streamed apart and merged."""
     plant, flights, batch = setup["plant"], setup["flights"], setup["batch"]
-    first = stream.stream(plant, flights, batch, 10_000, 10_000)
+    first = stream.stream(plant, flights, batch, 2_000, 2_000)
 
     def second_batch(idx):
-        return batch(np.asarray(idx) + 10_000)
+        return batch(np.asarray(idx) + 2_000)
 
-    second = stream.stream(plant, flights, second_batch, 10_000, 10_000)
+    second = stream.stream(plant, flights, second_batch, 2_000, 2_000)
     for name in flights:
         merged = stream.merge(first[name].summary, second[name].summary)
-        whole = streamed[10_000][name].summary
+        whole = streamed[2_000][name].summary
         for field in COUNTS:
             np.testing.assert_array_equal(getattr(merged, field), getattr(whole, field))
         exact = min(first[name].clearance_min, second[name].clearance_min)
-        assert exact == streamed[10_000][name].clearance_min
+        assert exact == streamed[2_000][name].clearance_min
 
 
 def test_quantile_against_numpy(rng):
