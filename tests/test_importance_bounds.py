@@ -150,3 +150,22 @@ def test_tracking_score_is_its_flights_clearance_and_batch_independent(paper, no
     np.testing.assert_allclose(got[:8], d.min(axis=(1, 2)), rtol=1e-12, atol=1e-12)
     alone = importance.TrackingFailure(sc, plan, "constant", spec, batch=1)
     np.testing.assert_allclose(alone.score(u[8:]), got[8:], rtol=1e-9, atol=1e-9)
+
+
+def test_escape_estimate_against_direct_sampling(shrunk):
+    """Escapes of an undersized funnel (Q_k times 0.8, constant y-wind up to 1 m/s): the
+    importance estimate with a defensive share and direct sampling of the same score on 2e4
+    uniform cubes lie in each other's intervals (CLT; two-sided Clopper-Pearson)."""
+    funnel, plant, ref, policy, spec = shrunk
+    failure = importance.Failure(plant, ref, policy, "constant", spec, "escape")
+    u = jax.random.uniform(jax.random.key(10), (20_000, failure.dimension))
+    k = int(np.sum(failure.score(np.asarray(u), True) < 0))
+    n = len(u)
+    low, high = stats.clopper_pearson(k, n)
+    est = importance.estimate(
+        failure.score, failure.dimension, jax.random.key(11), 4000, 2000, defensive=0.2
+    )
+    assert 50 < k < n - 50, k
+    assert est.ci95_low <= k / n <= est.ci95_high, (est, k)
+    assert low <= est.probability <= high, (est, k)
+    assert est.mixture_bound >= est.probability
