@@ -140,3 +140,73 @@ def test_small_run_brute_force_and_importance_agree(paper, nominal, tmp_path):
     summary = pd.read_csv(tmp_path / "summary.csv")
     assert list(summary.columns) == [*stats.SUMMARY_COLUMNS, "fuel_std"]
     assert int(summary["collisions"].iloc[0]) == row["bf_collisions"]
+
+
+@pytest.mark.slow
+def test_is_only_cases_write_a_row_per_class_and_event(paper, nominal, tmp_path):
+    """is_only.csv from the cases as data: an undersized funnel (some winds escape it), its
+    collision and escape rows, and tracking with margin's collision row; the escape row finds
+    failures, and every row's exact bound is CP(k, n) / a of its own counts."""
+    import dataclasses
+
+    import numpy as np
+    from test_montecarlo import lyapunov_funnel
+
+    from jaxscp.lqr import tracking_gains
+    from jaxscp.montecarlo import rollout
+    from jaxscp.scp import ScpEngine
+
+    K = tracking_gains(paper.scenario, paper.lqr)
+    funnel = lyapunov_funnel(paper.scenario, nominal, K, 1.0, shrink=0.8)
+    rollout.funnel_to_npz(funnel, tmp_path / "funnel.npz")
+    cases = [
+        dict(
+            strategy="funnel",
+            wind_classes=["constant"],
+            events=["collision", "escape"],
+            samples=2000,
+            population=1000,
+            stages=4,
+        ),
+        dict(
+            strategy="tracking_scp_margin",
+            wind_classes=["constant"],
+            samples=64,
+            population=64,
+            stages=2,
+        ),
+    ]
+    cfg = from_mapping(
+        rare_events.RareEventsConfig,
+        dict(
+            nominal_margin=0.72,
+            n_substeps=4,
+            brute_force_samples=2000,
+            is_samples=1000,
+            population=1000,
+            stages=4,
+            funnel_file=str(tmp_path / "funnel.npz"),
+            is_only=cases,
+        ),
+        "rare_events",
+    )
+    study = dataclasses.replace(paper, sections={"rare_events": cfg})
+    ctx = section_context(study, nominal, tmp_path / "out")
+    ctx.engine = ScpEngine(paper.scenario, paper.scp)
+    rare_events.run(ctx, cfg)
+    rows = pd.read_csv(tmp_path / "out" / "is_only.csv")
+    assert list(rows.columns) == list(rare_events.IS_ONLY_COLUMNS)
+    got = list(zip(rows.strategy, rows.event, strict=True))
+    assert got == [
+        ("funnel", "collision"),
+        ("funnel", "escape"),
+        ("tracking_scp_margin", "collision"),
+    ]
+    escape = rows.iloc[1]
+    assert escape.is_failures > 0 and escape.is_estimate > 0 and escape.is_worst_score < 0
+    assert bool(escape.certificate_covers)  # 'varying' at the section's 1 m/s
+    assert pd.isna(rows.iloc[2].certificate_covers)
+    for r in rows.itertuples():
+        want = stats.clopper_pearson_upper(int(r.is_failures), int(r.is_samples)) / 0.5
+        assert r.is_mixture_cp95_one_sided_high == pytest.approx(min(1.0, want), rel=1e-5)
+    assert np.all(rows.is_samples == [2000, 2000, 64])
