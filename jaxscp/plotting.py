@@ -22,48 +22,59 @@ OBSTACLE_STYLE = dict(facecolor="tab:gray", edgecolor="k", alpha=0.35, lw=1.0)
 def draw_obstacles(ax, scenario: Scenario, plane: str = "xy", margin: float = 0.0) -> None:
     """Obstacle cross-sections through their centres, to scale, in `plane` ('xy' or 'xz'): a
     sphere a circle; a cylinder a circle from above, a rectangle from the side (an unbounded
-    end drawn to the scene's edge). `margin` > 0 adds the grown outline, dashed."""
+    end running off the panel, which it does not widen). `margin` > 0 adds the grown
+    outline, dashed."""
     for obstacle in scenario.obstacles:
-        ax.add_patch(_outline(scenario, obstacle, plane, **OBSTACLE_STYLE))
+        shapes = [(obstacle, OBSTACLE_STYLE)]
         if margin > 0:
-            grown = obstacle.inflated(margin)
-            ax.add_patch(_outline(scenario, grown, plane, fill=False, ls="--", ec="k", lw=0.8))
+            shapes.append((obstacle.inflated(margin), dict(fill=False, ls="--", ec="k", lw=0.8)))
+        for shape, style in shapes:
+            patch = _outline(shape, plane, **style)
+            unbounded = isinstance(shape, Cylinder) and not np.all(np.isfinite(shape.z_range))
+            if plane == "xz" and unbounded:
+                ax.add_artist(patch)  # clipped to the panel, left out of its limits
+            else:
+                ax.add_patch(patch)
     ax.set_aspect("equal")
     ax.set_xlabel(f"{plane[0]} [m]")
     ax.set_ylabel(f"{plane[1]} [m]")
     ax.grid(alpha=0.3)
 
 
-def _outline(scenario: Scenario, obstacle: Obstacle, plane: str, **style):
+FAR = 1.0e4  # m, where a side view draws a pillar's unbounded end (clipped to the panel)
+
+
+def _outline(obstacle: Obstacle, plane: str, **style):
     """The patch of one obstacle's section in `plane`."""
     if isinstance(obstacle, Cylinder):
         x, y = obstacle.center
         if plane == "xy":
             return plt.Circle((x, y), obstacle.radius, **style)
-        lo, hi = _z_span(scenario, obstacle)
+        lo, hi = np.clip(obstacle.z_range, -FAR, FAR)
         return plt.Rectangle((x - obstacle.radius, lo), 2 * obstacle.radius, hi - lo, **style)
     i, j = (0, 1) if plane == "xy" else (0, 2)
     c = np.asarray(obstacle.center)
     return plt.Circle((c[i], c[j]), obstacle.radius, **style)
 
 
-def _z_span(scenario: Scenario, cylinder: Cylinder) -> tuple[float, float]:
-    """A cylinder's (bottom, top) in m, an unbounded end cut at the scene's edge."""
+def _z_span(scenario: Scenario, cylinder: Cylinder, pad: float) -> tuple[float, float]:
+    """A cylinder's (bottom, top) in m, an unbounded end cut `pad` beyond the scene's other
+    heights (start, goal, spheres, caps)."""
     lo, hi = cylinder.z_range
-    edge = _ends(scenario, 2, finite_only=True)
-    reach = 1.0 + max([0.0, *(o.radius for o in scenario.obstacles)])
-    lo = lo if np.isfinite(lo) else min(edge) - reach
-    hi = hi if np.isfinite(hi) else max(edge) + reach
+    edge = _ends(scenario, 2)
+    lo = lo if np.isfinite(lo) else min(edge) - pad
+    hi = hi if np.isfinite(hi) else max(edge) + pad
     return lo, hi
 
 
-def _ends(scenario: Scenario, axis: int, finite_only: bool = False) -> list[float]:
-    """The start's, the goal's and every obstacle's extreme coordinates (m) along `axis`."""
+def _ends(scenario: Scenario, axis: int) -> list[float]:
+    """The start's, the goal's and every obstacle's extreme coordinates (m) along `axis` (a
+    cylinder's caps along z, where it has them)."""
     ends = [scenario.x_init[axis], scenario.x_final[axis]]
     for o in scenario.obstacles:
         if isinstance(o, Cylinder) and axis == 2:
             ends += [z for z in (o.z_min, o.z_max) if z is not None]
-        elif not (finite_only and isinstance(o, Cylinder)):
+        else:
             ends += [o.center[axis] - o.radius, o.center[axis] + o.radius]
     return ends
 
@@ -100,7 +111,7 @@ def nominal_figures(scenario: Scenario, nominal: Trajectory, folder: Path) -> No
     u, v = np.mgrid[0 : 2 * np.pi : 30j, 0 : np.pi : 15j]
     for s in scenario.obstacles:
         if isinstance(s, Cylinder):
-            lo, hi = _z_span(scenario, s)
+            lo, hi = _z_span(scenario, s, pad=0.3)
             height = lo + (hi - lo) * v / np.pi
             surface = (s.center[0] + s.radius * np.cos(u), s.center[1] + s.radius * np.sin(u))
             surface += (height,)
