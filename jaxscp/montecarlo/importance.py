@@ -4,36 +4,45 @@ Every wind class is a transform of a vector u uniform on the unit cube [0, 1)^D
 (`wind.wind_from_uniforms`: a normal variate is ndtri(u_i)), mixtures and on-the-bound
 amplitudes included, so the density of a sample is 1 on the cube whatever the class. A failure
 is a score below 0 (`collision`: the min path clearance; `escape`: 1 + ESCAPE_TOL minus the
-funnel's containment ratio after the start).
+funnel's containment ratio max_k c_k eta_k' Q_k^-1 eta_k after the start, the certificate's
+margin). `Failure` scores the vmappable linear-feedback strategies, `TrackingFailure` the
+batched tracking closed loop.
 
 The proposal q has independent coordinates, each with a piecewise-constant density on fixed
 bins of [0, 1) (`EDGES`: geometric towards both ends, with 0.5 an edge), probabilities pi_db:
 it can put the mass of a sign, an on-the-bound indicator or a large amplitude where the
 failures are, which a Gaussian shift of the variates' normal scores does poorly (the failure
 set of a bounded wind is a corner of the cube). Every bin keeps at least `floor` times its
-nominal probability, so the likelihood ratio w(u) = prod_d width_d,b / pi_d,b (b the bin of
-u_d) is bounded by floor^-D. A cross-entropy search picks pi: each stage draws `population`
-samples, takes the elite at or below the `elite_fraction` quantile of the score (clipped at
-0), and sets pi to the elite's bin frequencies weighted by the likelihood ratio (the
-cross-entropy optimum in this family), smoothed, floored, and with a share `spread` spread
-evenly over the bins (so that the next tail bin is ever sampled); it stops once the level reaches
-0 (or after `stages`). The estimate then uses `samples` fresh samples (another key) from the
-final q: p_hat = mean(1_F(u_i) w(u_i)), with exact collision verdicts.
+nominal probability. A cross-entropy search picks pi: each stage draws `population` samples,
+takes the elite at or below the `elite_fraction` quantile of the score (clipped at 0), and sets
+pi to the elite's bin frequencies weighted by the likelihood ratio (the cross-entropy optimum
+in this family), smoothed, floored, and with a share `spread` spread evenly over the bins (so
+that the next tail bin is ever sampled). It stops once the level reaches 0, after `stages`, or
+when the level has stopped falling for `patience` stages (a worst case the strategy holds, or
+an atom of the class); the lowest score it met is its worst case found. The estimate then uses
+`samples` fresh samples (another key) from the defensive mixture a + (1 - a) q (a =
+`defensive`, the nominal density 1): w(u) = 1 / (a + (1 - a) q(u)) <= 1 / a, and p_hat =
+mean(1_F(u_i) w(u_i)), with exact collision verdicts for `Failure`.
 
 Interval: the final samples are independent of the search, so the terms Y_i = 1_F(u_i) w(u_i)
-are i.i.d. with mean P(F) exactly (q > 0 on the whole cube) and bounded (w <= floor^-D), so
-every moment is finite and the central limit theorem gives the asymptotic 95 % interval
-p_hat +- 1.96 s / sqrt(n), s the sample standard deviation of the Y_i. It is asymptotic: its
-coverage needs enough failures among the final samples; the effective sample size of the
-failures (sum Y)^2 / sum Y^2 is reported with it, and a row with few effective failures
-should be read as an order of magnitude. With no failure among the final samples the
-estimate is 0 and no interval follows from it; `level_bound` then bounds P(F) by the upper
-end of the same interval for the lowest level L the search reached: {score <= L} contains F
-when L >= 0 (the final score is a certified lower bound of the clearance), so its
-probability bounds P(F) from above (asymptotically, as the interval itself, and only when
-that event's effective sample size `level_effective_samples` is large: a proposal fitted to
-the search's worst winds can weight the event's samples so unevenly that the bound means
-nothing).
+are i.i.d. with mean P(F) exactly (the mixture is > 0 on the whole cube) and bounded (w <=
+floor^-D, and <= 1 / a with a defensive share), so every moment is finite and the central
+limit theorem gives the asymptotic 95 % interval p_hat +- 1.96 s / sqrt(n), s the sample
+standard deviation of the Y_i. It is asymptotic: its coverage needs enough failures among the
+final samples; the effective sample size of the failures (sum Y)^2 / sum Y^2 is reported with
+it, and a row with few effective failures should be read as an order of magnitude.
+
+Upper bounds, for rows with few or no failures:
+- `mixture_bound`, exact: with k failures among the n final samples, P_mix(F) <= CP(k, n) (the
+  one-sided 95 % Clopper-Pearson bound of the i.i.d. mixture draws), and P(F) = E_mix[1_F w]
+  <= P_mix(F) / a since w <= 1 / a everywhere; it holds whatever the search did, and with k =
+  0 it is (1 - 0.05^(1/n)) / a, never below brute force's bound from n samples (the failures
+  could lie where q is thin, so only the largest ratio 1 / a can multiply P_mix(F)).
+- `level_bound`, asymptotic: the CLT upper end for P(score <= L), L >= 0 the search's last
+  level, an event that contains F (the final score is a certified lower bound of the
+  clearance); meaningful only when that event's effective sample size
+  `level_effective_samples` is large (a proposal fitted to the search's worst winds can weight
+  the event's samples so unevenly that the bound means nothing).
 """
 
 from __future__ import annotations
