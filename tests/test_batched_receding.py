@@ -85,6 +85,26 @@ def test_block_tridiagonal_factorisation_solves_the_dense_system(rng):
     np.testing.assert_allclose(x.ravel(), np.linalg.solve(M, b.ravel()), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("R", [6, 3, 1])
+def test_structured_rows_equal_the_dense_stage_matrices(small, rng, R):
+    """`rows` and `rows_T` (from the rows' structure) against the dense G0, G1 of the stages,
+    with walls, a WARC offset and an observed state off the plan."""
+    scenario, scp, nominal = small
+    plant = br.make_plant(scenario, scp, br.RecedingSettings(), walls=(WALL,), warc=True)
+    ref = np.column_stack([nominal.x, nominal.u]) + 0.1 * rng.normal(size=(7, 9))
+    x_obs = np.asarray(scenario.x_init, float) + 0.2
+    st = br.build_stages(plant, jnp.asarray(ref), R, jnp.asarray(x_obs), jnp.full(6, 0.01))
+    x = rng.normal(size=(7, 9)) * np.asarray(st.free)
+    y = rng.normal(size=st.c.shape)
+    G0, G1, c = (np.asarray(a) for a in (st.G0, st.G1, st.c))
+    x_next = np.concatenate([x[1:], np.zeros((1, 9))])
+    dense = np.einsum("kmn,kn->km", G0, x) + np.einsum("kmn,kn->km", G1, x_next) + c
+    b = np.einsum("kmn,km->kn", G1, y)
+    dense_T = np.einsum("kmn,km->kn", G0, y) + np.concatenate([np.zeros((1, 9)), b[:-1]])
+    np.testing.assert_allclose(br.rows(plant, st, jnp.asarray(x)), dense, atol=1e-12)
+    np.testing.assert_allclose(br.rows_T(plant, st, jnp.asarray(y)), dense_T, atol=1e-12)
+
+
 def agreement(small, variant, wind):
     """Per flight: the cvxpy and batched node plans, statuses, collided flags, min clearances."""
     scenario, scp, nominal = small

@@ -241,50 +241,43 @@ def _lower_solve(L: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.stack(y)
 
 
-def _upper_solve(L: jax.Array, y: jax.Array) -> jax.Array:
-    """L'^-1 y for lower-triangular L (n, n), y (n,)."""
-    n = L.shape[-1]
-    x = [None] * n
-    for i in reversed(range(n)):
-        acc = y[i] - sum((L[k, i] * x[k] for k in range(i + 1, n)), 0.0)
-        x[i] = acc / L[i, i]
-    return jnp.stack(x)
-
-
 def block_factor(D: jax.Array, E: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Block Cholesky of the SPD block-tridiagonal matrix with diagonal blocks D (K, 9, 9) and
-    super-diagonal blocks E (K, 9, 9) (E_i couples stages i and i + 1; E_{K-1} unused):
-    diagonal factors L (K, 9, 9) and sub-diagonal blocks Wt (K, 9, 9), Wt_i = L_{i-1}^-1 E_{i-1}."""
+    super-diagonal blocks E (K, 9, 9) (E_i couples stages i and i + 1; E_{K-1} unused): the
+    inverses of the diagonal factors Li (K, 9, 9), Li_i = L_i^-1, and the sub-diagonal blocks
+    Wt (K, 9, 9), Wt_i = L_{i-1}^-1 E_{i-1}. (The inverses turn every solve with the factors
+    into matrix-vector products.)"""
     E_prev = jnp.concatenate([jnp.zeros_like(E[:1]), E[:-1]])
+    eye = jnp.eye(NS, dtype=D.dtype)
 
-    def step(L_prev, inputs):
+    def step(Li_prev, inputs):
         D_i, E_i, first = inputs
-        Wt = jnp.where(first, 0.0, _lower_solve(L_prev, E_i))
-        L = _chol(D_i - Wt.T @ Wt)
-        return L, (L, Wt)
+        Wt = jnp.where(first, 0.0, Li_prev @ E_i)
+        Li = _lower_solve(_chol(D_i - Wt.T @ Wt), eye)
+        return Li, (Li, Wt)
 
     first = jnp.arange(D.shape[0]) == 0
-    _, (L, Wt) = jax.lax.scan(step, jnp.eye(NS, dtype=D.dtype), (D, E_prev, first))
-    return L, Wt
+    _, (Li, Wt) = jax.lax.scan(step, eye, (D, E_prev, first))
+    return Li, Wt
 
 
-def block_solve(L: jax.Array, Wt: jax.Array, b: jax.Array) -> jax.Array:
+def block_solve(Li: jax.Array, Wt: jax.Array, b: jax.Array) -> jax.Array:
     """Solve M x = b (K, 9) with the factors of `block_factor`."""
 
     def fwd(y_prev, inputs):
-        L_i, Wt_i, b_i = inputs
-        y = _lower_solve(L_i, b_i - Wt_i.T @ y_prev)
+        Li_i, Wt_i, b_i = inputs
+        y = Li_i @ (b_i - Wt_i.T @ y_prev)
         return y, y
 
-    _, y = jax.lax.scan(fwd, jnp.zeros(NS, b.dtype), (L, Wt, b))
+    _, y = jax.lax.scan(fwd, jnp.zeros(NS, b.dtype), (Li, Wt, b), unroll=True)
     Wt_next = jnp.concatenate([Wt[1:], jnp.zeros_like(Wt[:1])])
 
     def bwd(x_next, inputs):
-        L_i, Wt_n, y_i = inputs
-        x = _upper_solve(L_i, y_i - Wt_n @ x_next)
+        Li_i, Wt_n, y_i = inputs
+        x = Li_i.T @ (y_i - Wt_n @ x_next)
         return x, x
 
-    _, x = jax.lax.scan(bwd, jnp.zeros(NS, b.dtype), (L, Wt_next, y), reverse=True)
+    _, x = jax.lax.scan(bwd, jnp.zeros(NS, b.dtype), (Li, Wt_next, y), reverse=True, unroll=True)
     return x
 
 
@@ -308,6 +301,10 @@ class Stages:
     hi: jax.Array  # (K, 9)
     obs_b: jax.Array  # (K, J (1 + P))
     wall_b: jax.Array  # (K, W)
+    interval_on: jax.Array  # (K,), 1.0 on stages 0..R-1 (dynamics rows)
+    inner_on: jax.Array  # (K,), 1.0 on stages 1..R (trust, node obstacle and wall rows)
+    obs0: jax.Array  # (K, J (1 + P), 9), obstacle rows' coefficients of stage i
+    obs1: jax.Array  # (K, J (1 + P), 3), and of U_{i+1}
     fuel_on: jax.Array  # (K,), 1.0 on stages 1..R-1 (the fuel rows that vary)
     term_on: jax.Array  # (K,), 1.0 on stage R
 
@@ -450,30 +447,59 @@ def build_stages(
         hi=hi,
         obs_b=obs_b,
         wall_b=wall_b,
+        interval_on=interval.astype(float),
+        inner_on=node_on,
+        obs0=to_rows(g0_obs),
+        obs1=to_rows(g1_obs)[..., NX:],
         fuel_on=fuel_on,
         term_on=term_on,
     )
 
 
-def rows(st: Stages, x: jax.Array) -> jax.Array:
-    """r = A x + c (K, m) for the free part x (K, 9)."""
-    x_next = jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])
-    return jnp.einsum("kmn,kn->km", st.G0, x) + jnp.einsum("kmn,kn->km", st.G1, x_next) + st.c
+def rows(plant: Plant, st: Stages, x: jax.Array) -> jax.Array:
+    """r = A x + c (K, m) for the free part x (K, 9), from the rows' structure (the dense G0,
+    G1 of `st` are for the factorisations)."""
+    x = x * st.free
+    X, U = x[:, :NX], x[:, NX:]
+    X1, U1 = _next(X), _next(U)
+    dyn = (X1 - X @ plant.A.T - U @ plant.B_minus.T - U1 @ plant.B_plus.T) * st.interval_on[:, None]
+    obs = jnp.einsum("krn,kn->kr", st.obs0, x) + jnp.einsum("krn,kn->kr", st.obs1, U1)
+    wall = (X[:, :3] @ plant.wall_n.T) * st.inner_on[:, None]
+    r = [dyn, U * st.fuel_on[:, None], X[:, :3] * st.inner_on[:, None], x]
+    r += [X * st.term_on[:, None], obs, wall]
+    return jnp.concatenate(r, axis=-1) + st.c
 
 
-def rows_T(st: Stages, y: jax.Array) -> jax.Array:
+def rows_T(plant: Plant, st: Stages, y: jax.Array) -> jax.Array:
     """A' y (K, 9)."""
-    a = jnp.einsum("kmn,km->kn", st.G0, y)
-    b = jnp.einsum("kmn,km->kn", st.G1, y)
-    return a + jnp.concatenate([jnp.zeros_like(b[:1]), b[:-1]])
+    b = _blocks(plant, y)
+    yd = b["dyn"] * st.interval_on[:, None]
+    X = -yd @ plant.A + b["term"] * st.term_on[:, None]
+    X = X.at[:, :3].add((b["trust"] + b["wall"] @ plant.wall_n) * st.inner_on[:, None])
+    U = -yd @ plant.B_minus + b["fuel"] * st.fuel_on[:, None]
+    X1, U1 = yd, -yd @ plant.B_plus + jnp.einsum("krn,kr->kn", st.obs1, b["obs"])
+    out = jnp.concatenate([X, U], axis=-1) + b["box"] + jnp.einsum("krn,kr->kn", st.obs0, b["obs"])
+    out = out + _prev(jnp.concatenate([X1, U1], axis=-1))
+    return out * st.free
+
+
+def _next(a: jax.Array) -> jax.Array:
+    """Stage i + 1's entries at stage i (zero past the last)."""
+    return jnp.concatenate([a[1:], jnp.zeros_like(a[:1])])
+
+
+def _prev(a: jax.Array) -> jax.Array:
+    """Stage i - 1's entries at stage i (zero before the first)."""
+    return jnp.concatenate([jnp.zeros_like(a[:1]), a[:-1]])
 
 
 def _assemble(st: Stages, h: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Blocks of P + A' diag(h) A, fixed entries replaced by identity rows and columns."""
-    D = jnp.einsum("kmn,km,kmo->kno", st.G0, h, st.G0) + jax.vmap(jnp.diag)(st.P)
-    D1 = jnp.einsum("kmn,km,kmo->kno", st.G1, h, st.G1)
+    G0h, G1h = st.G0 * h[:, :, None], st.G1 * h[:, :, None]
+    D = jnp.einsum("kmn,kmo->kno", G0h, st.G0) + jax.vmap(jnp.diag)(st.P)
+    D1 = jnp.einsum("kmn,kmo->kno", G1h, st.G1)
     D = D + jnp.concatenate([jnp.zeros_like(D1[:1]), D1[:-1]])
-    E = jnp.einsum("kmn,km,kmo->kno", st.G0, h, st.G1)
+    E = jnp.einsum("kmn,kmo->kno", G0h, st.G1)
     return D, E
 
 
@@ -520,9 +546,9 @@ def prox(plant: Plant, st: Stages, v: jax.Array) -> jax.Array:
 
 
 def _score(plant: Plant, st: Stages, x: jax.Array, y: jax.Array, s: RecedingSettings):
-    r = rows(st, x)
+    r = rows(plant, st, x)
     prim = jnp.max(jnp.abs(r - prox(plant, st, r + y / plant.rho)))
-    Px, Aty = st.P * x, rows_T(st, y)
+    Px, Aty = st.P * x, rows_T(plant, st, y)
     dual = jnp.max(jnp.abs((Px + st.q + Aty) * st.free))
     sp = jnp.maximum(jnp.max(jnp.abs(r)), 1.0)
     sd = jnp.maximum(
@@ -537,7 +563,7 @@ def _model(plant: Plant, st: Stages, x: jax.Array, y: jax.Array, s: RecedingSett
     at row values r, its diagonal row curvature h, and the extra stage blocks (fuel Hessian,
     trust faces) at x."""
     sig, w = s.sigma, plant.weights
-    r = rows(st, x)
+    r = rows(plant, st, x)
     v = _blocks(plant, r + y / plant.rho)
     yb = _blocks(plant, y)
     rho = _blocks(plant, plant.rho)
@@ -605,10 +631,10 @@ def _polish_step(plant: Plant, st: Stages, x, y, s: RecedingSettings, dyn_equal:
     grad_rows, h, extra = _model(plant, st, x, y, s, dyn_equal)
     D, E = _assemble(st, h)
     D, E = _dirichlet(st, D + extra, E)
-    L, Wt = block_factor(D, E)
-    g = (st.P * x + st.q + rows_T(st, grad_rows(rows(st, x)))) * st.free
-    x_new = x - block_solve(L, Wt, g) * st.free
-    return x_new, grad_rows(rows(st, x_new))
+    Li, Wt = block_factor(D, E)
+    g = (st.P * x + st.q + rows_T(plant, st, grad_rows(rows(plant, st, x)))) * st.free
+    x_new = x - block_solve(Li, Wt, g) * st.free
+    return x_new, grad_rows(rows(plant, st, x_new))
 
 
 def _keep_better(best, x, y, score):
@@ -676,7 +702,7 @@ class Qp:
 def _qp_start(plant: Plant, st: Stages, full_x: jax.Array, y: jax.Array, s) -> Qp:
     """The subproblem's ADMM state warm-started from a plan (K, 9) and its multipliers."""
     x0 = (full_x - st.s_fix) * st.free
-    z0 = prox(plant, st, rows(st, x0) + y / plant.rho)
+    z0 = prox(plant, st, rows(plant, st, x0) + y / plant.rho)
     score = _score(plant, st, x0, y, s)
     return Qp(z=z0, y=y, best_x=x0, best_y=y, best_score=score, rounds=jnp.asarray(0))
 
@@ -685,16 +711,19 @@ def qp_round(plant: Plant, st: Stages, qp: Qp, s: RecedingSettings) -> Qp:
     """`s.iterations` ADMM iterations from the state, then the safeguarded polish of the
     iterate; the best pair kept."""
     D, E = _dirichlet(st, *_assemble(st, jnp.broadcast_to(plant.rho, st.c.shape)))
-    L, Wt = block_factor(D, E)
+    Li, Wt = block_factor(D, E)
     rho = plant.rho
 
     def x_step(z, y):
-        return block_solve(L, Wt, (rows_T(st, rho * (z - st.c) - y) - st.q) * st.free) * st.free
+        return (
+            block_solve(Li, Wt, (rows_T(plant, st, rho * (z - st.c) - y) - st.q) * st.free)
+            * st.free
+        )
 
     def iterate(_, zy):
         z, y = zy
         x = x_step(z, y)
-        r = s.alpha * rows(st, x) + (1 - s.alpha) * z
+        r = s.alpha * rows(plant, st, x) + (1 - s.alpha) * z
         z = prox(plant, st, r + y / rho)
         return z, y + rho * (r - z)
 
@@ -776,7 +805,7 @@ def _round(plant: Plant, wind: jax.Array, maps: SubstepMaps, s: RecedingSettings
     new = jnp.clip(qp.best_x, st.lo, st.hi) * st.free + st.s_fix
     active = (jnp.arange(K) <= R)[:, None]
     step = jnp.max(jnp.where(active, jnp.abs(new - c.ref), 0.0))
-    virtual = jnp.sum(jnp.abs(_blocks(plant, rows(st, new - st.s_fix))["dyn"]))
+    virtual = jnp.sum(jnp.abs(_blocks(plant, rows(plant, st, new - st.s_fix))["dyn"]))
     fuel = jnp.sum(jnp.linalg.norm(new[:, NX:], axis=-1) * (jnp.arange(K) < R))
     change = jnp.abs(c.fuel_prev - fuel) / jnp.maximum(jnp.abs(fuel), 1e-12)
     conv = (virtual <= plant.tol_virtual) & (
