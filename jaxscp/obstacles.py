@@ -51,6 +51,10 @@ class Sphere:
         """The sphere with its radius grown by `margin` (m)."""
         return dataclasses.replace(self, radius=self.radius + margin)
 
+    def seen_from_slab(self, z_lo: float, z_hi: float) -> Sphere:
+        """The sphere (its part within z_lo <= z <= z_hi is the sphere's own)."""
+        return self
+
     def signed_distance(self, p: Any, xp: ModuleType = np) -> Any:
         """Signed distance (m) of points p (..., 3) to the surface, (...)."""
         return xp.linalg.norm(p - xp.asarray(self.center), axis=-1) - self.radius
@@ -129,6 +133,18 @@ class Cylinder:
         """The pillar grown by `margin` (m) in radius and at both caps."""
         grow = {k: None if z is None else z + s * margin for k, z, s in self._caps()}
         return dataclasses.replace(self, radius=self.radius + margin, **grow)
+
+    def seen_from_slab(self, z_lo: float, z_hi: float) -> Cylinder:
+        """The pillar as points with z_lo <= z <= z_hi (m) meet it: a cap beyond that range
+        left out (the part within the slab is the same), so that the linearisation never
+        pushes such points towards a cap they cannot reach (a planar flight inside a pillar
+        leaves it sideways)."""
+        drop = {}
+        if self.z_max is not None and z_hi < self.z_max:
+            drop["z_max"] = None
+        if self.z_min is not None and z_lo > self.z_min:
+            drop["z_min"] = None
+        return dataclasses.replace(self, **drop) if drop else self
 
     def _caps(self):
         return (("z_min", self.z_min, -1.0), ("z_max", self.z_max, 1.0))

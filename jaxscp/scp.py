@@ -246,8 +246,10 @@ class ConvexSubproblem:
         tangent = np.asarray(segment.x_final[:3]) - np.asarray(segment.x_init[:3])
         tie_break = tie_break_normal(cfg.tie_break_direction, tangent)
         radial = horizontal_tie_break(cfg.tie_break_direction, tangent)
+        slab = (scen.x_min[2], scen.x_max[2])  # m, the heights the state box allows
         for j, obstacle in enumerate(scen.obstacles):
             grown = obstacle.inflated(cfg.clearance_buffer).inflated(segment.radius_margin)
+            grown = grown.seen_from_slab(*slab)
             a, b = grown.halfspace(p_ref, radial if isinstance(grown, Cylinder) else tie_break)
             if cfg.obstacle_linearization == "barrier":
                 a, b = _barrier_rows(grown, p_ref, a, b)

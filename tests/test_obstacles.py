@@ -155,6 +155,25 @@ def test_scp_plans_around_pillars_and_metrics_agree(pillar_plan):
     assert not metrics.collided and metrics.node_violation == 0.0
 
 
+def test_a_pillar_capped_below_the_flight_plane_is_flown_over():
+    """The cap's rows: a pillar ending 0.5 m below z = 0 leaves the obstacle-free straight
+    flight as it is; one reaching 0.5 m above it is flown around."""
+    free = plan(dataclasses.replace(preset("paper_planar"), obstacles=()))
+    assert free.converged
+    results = {}
+    for top in (-0.5, 0.5):
+        pillar = Cylinder(center=(0.0, 0.0), radius=2.0, z_min=-3.0, z_max=top)
+        scenario = dataclasses.replace(preset("paper_planar"), obstacles=(pillar,))
+        results[top] = plan(scenario)
+        assert results[top].converged, results[top].message
+    below, above = results[-0.5].trajectory, results[0.5].trajectory
+    np.testing.assert_allclose(below.x, free.trajectory.x, atol=1e-3)  # ScpConfig.tol_step
+    assert np.max(np.abs(np.asarray(below.x)[:, 1])) < 1e-9  # straight along y = 0
+    assert np.max(np.abs(np.asarray(above.x)[:, 1])) > 1.9  # around the 2 m radius
+    _, states = dense_states(scenario, above.x, above.u, 50)
+    assert np.min(np.hypot(states[:, 0], states[:, 1])) >= 2.0 - 1e-6
+
+
 @pytest.fixture(scope="module")
 def pillar_flights(pillar_plan):
     from jaxscp.lqr import LqrConfig, tracking_gains
