@@ -529,6 +529,7 @@ def _command(args: argparse.Namespace) -> int:
                 samples_csv=args.samples_csv,
                 progress=not (args.no_progress or args.quiet),
                 scheduler=args.scheduler,
+                background=True,
             )
             folder = run_study(study, args.results, options)
             print(f"wrote {folder}")

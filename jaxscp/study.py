@@ -97,6 +97,9 @@ class RunOptions:
     samples_csv: bool = False  # also write per-sample rows
     progress: bool = True  # show progress bars on stderr
     scheduler: str | None = None  # dask scheduler address; overrides the study's, "" a local pool
+    # sections with `precompute` start it in a spawned process (the calling script needs the
+    # `if __name__ == "__main__":` guard); the CLI sets it
+    background: bool = False
 
     def __post_init__(self) -> None:
         if self.scheduler:
@@ -366,10 +369,10 @@ def summarise_warnings(caught: list[warnings.WarningMessage]) -> list[dict[str, 
 def _write_results(study: Study, tmp: Path, options: RunOptions, resources: dict) -> dict:
     """Every part of the study written into `tmp`; returns the manifest. A section module's
     optional `precompute(study, cfg)` (work that needs the study alone, and no other section's
-    output) runs in another process from the start, where there are other sections to overlap
-    it with and a core for it; its value reaches the section's `run` as ctx.precomputed[key],
-    and that section runs after the others. What each section logs and warns is replayed in
-    the study's order, so the manifest is the one a run in one process writes."""
+    output) runs in another process from the start with `options.background`, where there are
+    other sections to overlap it with and a core for it; its value reaches the section's `run`
+    as ctx.precomputed[key], and that section runs after the others. What each section warns
+    is replayed in the study's order, so the manifest is the one a run in one process writes."""
     from jaxscp import plotting  # matplotlib only when a study actually runs
     from jaxscp.metrics import plan_metrics
 
@@ -378,7 +381,9 @@ def _write_results(study: Study, tmp: Path, options: RunOptions, resources: dict
         background = {
             key: stack.enter_context(_Background(key, study, cfg))
             for key, cfg in study.sections.items()
-            if _overlaps(study, key)
+            if options.background
+            and hasattr(section_module(key), "precompute")
+            and _worth_a_process(study)
         }
         engine = ScpEngine(study.scenario, study.scp)
         segment = nominal_segment(study.scenario)
@@ -441,13 +446,13 @@ def _write_results(study: Study, tmp: Path, options: RunOptions, resources: dict
     }
 
 
-def _overlaps(study: Study, key: str) -> bool:
-    """Whether section `key` computes in another process: it has `precompute`, the study has
-    other sections, and there is a second core."""
+def _worth_a_process(study: Study) -> bool:
+    """Whether a section's precompute pays for its own process: the study has other sections
+    to overlap it with, and a core is idle (on busy cores the process only adds its start)."""
     from jaxscp.executor import cpu_count
 
-    has = hasattr(section_module(key), "precompute")
-    return has and len(study.sections) > 1 and cpu_count() > 1
+    idle = cpu_count() - os.getloadavg()[0] >= 1.0 if hasattr(os, "getloadavg") else False
+    return len(study.sections) > 1 and idle
 
 
 # A record held for replay: a Python warning, or a log record.
@@ -547,7 +552,10 @@ class _Background:
         try:
             value, records = self._future.result()
         except BrokenProcessPool as err:
-            raise StudyFailed(f"{self.key}: the background process died ({err})") from None
+            raise StudyFailed(
+                f"{self.key}: the background process died ({err}; a script that runs a study "
+                "with RunOptions(background=True) needs the `if __name__ == '__main__':` guard)"
+            ) from None
         for record in records:
             if isinstance(record, logging.LogRecord):
                 _replay(record)
