@@ -11,7 +11,8 @@ the signed distance; a fixed `tie_break` direction where it is undefined), and t
 keep-out half-space a . p >= b about a reference point, tangent to the obstacle (scaled by
 1 / radius); on the host, the support function and the funnel's clearance of an ellipsoid.
 Obstacles grown by a margin (`inflated`) keep their shape: a cylinder grows in radius and at
-both caps by the margin, a superset of every point within the margin of it.
+both caps by the margin, a superset of every point within the margin of it. `seen_from_slab`
+leaves out a cap that points within a band of heights cannot reach (the planner's state box).
 """
 
 from __future__ import annotations
@@ -71,7 +72,9 @@ class Sphere:
             diff / xp.where(degenerate, 1.0, dist)[..., None],
         )
 
-    def halfspace(self, p_ref: Any, tie_break: Any = (0.0, 1.0, 0.0), xp: ModuleType = np):
+    def halfspace(
+        self, p_ref: Any, tie_break: Any = (0.0, 1.0, 0.0), xp: ModuleType = np
+    ) -> tuple[Any, Any]:
         """The keep-out half-space a . p >= b (a (..., 3), b (...)) linearised about p_ref
         (..., 3): the tangent plane at the surface point along the normal, scaled by 1 / R."""
         normal = self.normal(p_ref, tie_break, xp)
@@ -189,7 +192,9 @@ class Cylinder:
         wz = xp.where(outside, wz / xp.where(outside, norm, 1.0), xp.where(side, 0.0, 1.0))
         return xp.stack([wr * ex, wr * ey, wz * ez], axis=-1)
 
-    def halfspace(self, p_ref: Any, tie_break: Any = (0.0, 1.0, 0.0), xp: ModuleType = np):
+    def halfspace(
+        self, p_ref: Any, tie_break: Any = (0.0, 1.0, 0.0), xp: ModuleType = np
+    ) -> tuple[Any, Any]:
         """The keep-out half-space a . p >= b (a (..., 3), b (...)) linearised about p_ref
         (..., 3): sd(p_ref) + n . (p - p_ref) >= 0, the plane tangent to the pillar at its point
         nearest p_ref (the nearest face's plane from inside), scaled by 1 / R."""
@@ -223,11 +228,6 @@ class Cylinder:
 
 Obstacle = Sphere | Cylinder
 SHAPES: dict[str, type] = {"sphere": Sphere, "cylinder": Cylinder}  # `shape` key -> class
-
-
-def shape_of(obstacle: Obstacle) -> str:
-    """The `shape` key of an obstacle: 'sphere' or 'cylinder'."""
-    return next(name for name, cls in SHAPES.items() if isinstance(obstacle, cls))
 
 
 def separation(
@@ -291,6 +291,5 @@ __all__ = [
     "Sphere",
     "obstacle_from_mapping",
     "separation",
-    "shape_of",
     "support_clearance",
 ]

@@ -111,6 +111,9 @@ def test_halfspace_is_tangent_and_keeps_the_obstacle_on_the_far_side(obstacle, r
     # and p_ref lies sd / R beyond it (the rows are scaled by 1 / R)
     gap = np.sum(a * p_ref, axis=1) - b
     np.testing.assert_allclose(gap * obstacle.radius, sd, atol=1e-12)
+    a_jax, b_jax = jax.jit(lambda p: obstacle.halfspace(p, xp=jnp))(jnp.asarray(p_ref))
+    np.testing.assert_allclose(np.asarray(a_jax), a, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(b_jax), b, atol=1e-12)
 
 
 def pillar_scenario():
@@ -274,6 +277,26 @@ def test_funnel_clearance_of_an_ellipsoid_against_boundary_sampling(p, rng):
     ]
     bound_w = support_clearance(PILLAR, np.array(p), M, W, 0.1)
     assert bound_w <= min(shifted) + 1e-12
+
+
+def test_sphere_ellipsoid_clearance_is_the_certificate_distance(rng):
+    """For a sphere the separation maximised over directions is the exact distance of the
+    certificate (the distance from the centre to the ellipsoid less the radius)."""
+    from jaxscp.funnel.certificate import point_ellipsoid_distance
+
+    sphere = Sphere(center=(1.0, 2.0, 0.5), radius=0.7)
+    checked = 0
+    for _ in range(8):
+        A = rng.normal(size=(3, 3))
+        M = 0.05 * (A @ A.T + 0.5 * np.eye(3))
+        p = np.asarray(sphere.center) + rng.normal(size=3) * 2.0
+        exact = point_ellipsoid_distance(np.asarray(sphere.center), p, M) - sphere.radius
+        if exact <= 0.05:
+            continue
+        bound = sphere.ellipsoid_clearance(p, M)
+        assert exact - 1e-6 <= bound <= exact + 1e-12
+        checked += 1
+    assert checked >= 4
 
 
 def test_toml_and_json_round_trip():
