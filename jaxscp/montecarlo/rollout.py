@@ -6,7 +6,9 @@ with the exact FOH sub-step map. The point mass is a double integrator per axis,
 sub-step map is a handful of scalars per axis (`Plant`); the kernel is written with scalar
 components, which XLA turns into fused loops over the batch. The plant and the obstacles are
 plain numbers compiled in as constants, and the sub-step minimum of the distances to all
-spheres is one reduction per node, so the sub-step positions are computed once.
+spheres is one reduction per node, so the sub-step positions are computed once. A scenario
+with cylinders (`jaxscp.obstacles`) adds their signed distances to that reduction (a generic
+path; a sphere-only scenario compiles the same kernel as without it).
 
 Path clearance is sampled at every sub-step end (`fly`); between two ends the path can dip
 closer to an obstacle. `fly_bounded` adds a certified bound on that dip, `fly_exact` the
