@@ -87,8 +87,8 @@ def test_block_tridiagonal_factorisation_solves_the_dense_system(rng):
 
 @pytest.mark.parametrize("R", [6, 3, 1])
 def test_structured_rows_equal_the_dense_stage_matrices(small, rng, R):
-    """`rows` and `rows_T` (from the rows' structure) against the dense G0, G1 of the stages,
-    with walls, a WARC offset and an observed state off the plan."""
+    """`rows`, `rows_T` and the assembled blocks (from the rows' structure) against the dense
+    G0, G1 of the stages, with walls, a WARC offset and an observed state off the plan."""
     scenario, scp, nominal = small
     plant = br.make_plant(scenario, scp, br.RecedingSettings(), walls=(WALL,), warc=True)
     ref = np.column_stack([nominal.x, nominal.u]) + 0.1 * rng.normal(size=(7, 9))
@@ -103,6 +103,16 @@ def test_structured_rows_equal_the_dense_stage_matrices(small, rng, R):
     dense_T = np.einsum("kmn,km->kn", G0, y) + np.concatenate([np.zeros((1, 9)), b[:-1]])
     np.testing.assert_allclose(br.rows(plant, st, jnp.asarray(x)), dense, atol=1e-12)
     np.testing.assert_allclose(br.rows_T(plant, st, jnp.asarray(y)), dense_T, atol=1e-12)
+    # The blocks of P + A' diag(h) A on the free entries.
+    h = rng.uniform(0.5, 2.0, size=st.c.shape)
+    D = np.einsum("kmn,km,kmo->kno", G0, h, G0) + np.stack([np.diag(p) for p in st.P])
+    D1 = np.einsum("kmn,km,kmo->kno", G1, h, G1)
+    D[1:] += D1[:-1]
+    E = np.einsum("kmn,km,kmo->kno", G0, h, G1)
+    D_mine, E_mine = br._dirichlet(st, *br._assemble(plant, st, jnp.asarray(h)))
+    D_ref, E_ref = br._dirichlet(st, jnp.asarray(D), jnp.asarray(E))
+    np.testing.assert_allclose(D_mine, D_ref, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(E_mine, E_ref, rtol=1e-12, atol=1e-9)
 
 
 def agreement(small, variant, wind):

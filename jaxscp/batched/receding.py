@@ -493,13 +493,21 @@ def _prev(a: jax.Array) -> jax.Array:
     return jnp.concatenate([jnp.zeros_like(a[:1]), a[:-1]])
 
 
-def _assemble(st: Stages, h: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Blocks of P + A' diag(h) A, fixed entries replaced by identity rows and columns."""
-    G0h, G1h = st.G0 * h[:, :, None], st.G1 * h[:, :, None]
-    D = jnp.einsum("kmn,kmo->kno", G0h, st.G0) + jax.vmap(jnp.diag)(st.P)
-    D1 = jnp.einsum("kmn,kmo->kno", G1h, st.G1)
-    D = D + jnp.concatenate([jnp.zeros_like(D1[:1]), D1[:-1]])
-    E = jnp.einsum("kmn,kmo->kno", G0h, st.G1)
+def _assemble(plant: Plant, st: Stages, h: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Blocks of P + A' diag(h) A: the rows that couple entries (dynamics, obstacles, walls)
+    contracted, the unit rows (fuel, trust, box, goal) added on the diagonal."""
+    lay = _layout(plant.centers.shape[0], plant.iA.shape[0], plant.wall_n.shape[0])
+    coupled = np.r_[lay["dyn"], lay["obs"], lay["wall"]]
+    G0, G1, hc = st.G0[:, coupled], st.G1[:, coupled], h[:, coupled, None]
+    D = jnp.einsum("kmn,kmo->kno", G0 * hc, G0)
+    D1 = jnp.einsum("kmn,kmo->kno", G1 * hc, G1)
+    E = jnp.einsum("kmn,kmo->kno", G0 * hc, G1)
+    b = _blocks(plant, h)
+    unit = st.P + b["box"] * st.free
+    unit = unit.at[:, :NX].add(b["term"] * st.term_on[:, None])
+    unit = unit.at[:, :3].add(b["trust"] * st.inner_on[:, None])
+    unit = unit.at[:, NX:].add(b["fuel"] * st.fuel_on[:, None])
+    D = D + _prev(D1) + jax.vmap(jnp.diag)(unit)
     return D, E
 
 
@@ -629,7 +637,7 @@ def _polish_step(plant: Plant, st: Stages, x, y, s: RecedingSettings, dyn_equal:
     """One Newton step on the active set of (x, y); the new x and duals. `dyn_equal`: every
     dynamics row held at zero, whatever the pair says (the second chain's first step)."""
     grad_rows, h, extra = _model(plant, st, x, y, s, dyn_equal)
-    D, E = _assemble(st, h)
+    D, E = _assemble(plant, st, h)
     D, E = _dirichlet(st, D + extra, E)
     Li, Wt = block_factor(D, E)
     g = (st.P * x + st.q + rows_T(plant, st, grad_rows(rows(plant, st, x)))) * st.free
@@ -710,7 +718,7 @@ def _qp_start(plant: Plant, st: Stages, full_x: jax.Array, y: jax.Array, s) -> Q
 def qp_round(plant: Plant, st: Stages, qp: Qp, s: RecedingSettings) -> Qp:
     """`s.iterations` ADMM iterations from the state, then the safeguarded polish of the
     iterate; the best pair kept."""
-    D, E = _dirichlet(st, *_assemble(st, jnp.broadcast_to(plant.rho, st.c.shape)))
+    D, E = _dirichlet(st, *_assemble(plant, st, jnp.broadcast_to(plant.rho, st.c.shape)))
     Li, Wt = block_factor(D, E)
     rho = plant.rho
 
