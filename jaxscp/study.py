@@ -510,7 +510,7 @@ def _precompute(key: str, study: Study, cfg: Any, jax_settings: dict, level: int
         value = section_module(key).precompute(study, cfg)
     for w in said:  # warnings travel as their category and first line
         if isinstance(w, warnings.WarningMessage):
-            w.message, w.source, w.file = w.category(_first_line(w.message)), None, None
+            w.message, w.source, w.file = _first_line(w.message), None, None
     return value, said
 
 
@@ -564,8 +564,8 @@ class _Background:
         return value
 
     def __exit__(self, *exc: object) -> None:
-        if not self._future.done():
-            for process in list(self._pool._processes.values()):
+        if not self._future.done():  # a failure or an interrupt here: stop the worker now
+            for process in list(self._pool._processes.values()):  # (no public handle)
                 process.terminate()
         self._pool.shutdown(wait=True, cancel_futures=True)
 
