@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from jaxscp.config import Scenario
-from jaxscp.metrics import FlightMetrics, flight_metrics
+from jaxscp.metrics import FlightMetrics, flight_metrics, sphere_arrays
 from jaxscp.simulate import SubstepMaps, propagate_interval, saturate
 from jaxscp.trajectory import COLUMNS, Trajectory
 
@@ -52,15 +52,16 @@ class Flight:
     wall_s: float  # s, strategy and simulation time
 
     def metrics(self, scenario: Scenario) -> FlightMetrics:
+        """The flight's metrics against every obstacle of the scenario (spheres, cylinders)."""
         return flight_metrics(  # host arrays in: one compiled program, no staging
             np.asarray(self.x),
             np.asarray(self.u_start),
             np.asarray(self.u_end),
             np.asarray(self.path[:, :3]),
-            scenario.centers,
-            scenario.radii,
+            *sphere_arrays(scenario),
             np.asarray(scenario.x_final, dtype=float),
             scenario.dt,
+            cylinders=scenario.cylinders,
         )
 
     @property

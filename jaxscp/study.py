@@ -39,6 +39,7 @@ from jaxscp.config import (
 )
 from jaxscp.executor import check_address
 from jaxscp.lqr import LqrConfig
+from jaxscp.obstacles import Obstacle, Sphere
 from jaxscp.planning import nominal_segment
 from jaxscp.scp import ScpEngine, ScpResult
 from jaxscp.trajectory import Trajectory
@@ -571,18 +572,36 @@ class _Background:
 
 
 def obstacle_hint(scenario: Scenario, margin: float) -> str:
-    """A note naming the obstacles that overlap once every radius grows by `margin` (m), for
+    """A note naming the obstacles that overlap once every one grows by `margin` (m), for
     the message of a failed solve ('' when none do)."""
+    grown = [o.inflated(margin) for o in scenario.obstacles]
     pairs = []
-    c, r = scenario.centers, scenario.radii + margin
-    for i in range(len(r)):
-        for j in range(i + 1, len(r)):
-            d = float(np.linalg.norm(c[i] - c[j]))
-            if d < r[i] + r[j]:
-                pairs.append(
-                    f"obstacles[{i}] and [{j}] ({d:.3g} m apart, radii {r[i]:.3g} + {r[j]:.3g} m)"
-                )
+    for i in range(len(grown)):
+        for j in range(i + 1, len(grown)):
+            a, b = grown[i], grown[j]
+            if isinstance(a, Sphere) and isinstance(b, Sphere):
+                d = float(np.linalg.norm(np.subtract(a.center, b.center)))
+                if d < a.radius + b.radius:
+                    pairs.append(
+                        f"obstacles[{i}] and [{j}] ({d:.3g} m apart, radii {a.radius:.3g} + "
+                        f"{b.radius:.3g} m)"
+                    )
+            elif (depth := _overlap(a, b)) > 0:
+                pairs.append(f"obstacles[{i}] and [{j}] (overlapping by {depth:.3g} m)")
     if not pairs:
         return ""
-    grown = f" grown by {margin:g} m" if margin else ""
-    return f"; note: overlapping obstacles{grown}: {', '.join(pairs)}"
+    grown_by = f" grown by {margin:g} m" if margin else ""
+    return f"; note: overlapping obstacles{grown_by}: {', '.join(pairs)}"
+
+
+def _overlap(a: Obstacle, b: Obstacle) -> float:
+    """How far (m) a cylinder and another obstacle reach into each other (<= 0: apart, as the
+    horizontal or vertical gap for two pillars, the sphere's distance to the pillar less its
+    radius for a sphere)."""
+    if isinstance(a, Sphere):
+        a, b = b, a
+    if isinstance(b, Sphere):
+        return b.radius - float(a.signed_distance(np.asarray(b.center, dtype=float)))
+    side = a.radius + b.radius - float(np.linalg.norm(np.subtract(a.center, b.center)))
+    (lo_a, hi_a), (lo_b, hi_b) = a.z_range, b.z_range
+    return min(side, min(hi_a, hi_b) - max(lo_a, lo_b))

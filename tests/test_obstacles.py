@@ -350,3 +350,90 @@ def test_sphere_only_consumers_refuse_a_cylinder():
     engine = ScpEngine(scenario, ScpConfig(obstacle_linearization="barrier"))
     with pytest.raises(ConfigError, match="barrier.*spheres only"):
         engine.subproblem(scenario.n_intervals)
+
+
+def test_strategies_section_flies_a_pillar_scenario(pillar_plan):
+    """The `[strategies]` flights on pillars: every flight's metrics are the hand formula's
+    clearance over its recorded sub-step path and nodes."""
+    from types import SimpleNamespace
+
+    from jaxscp.config import ScpConfig
+    from jaxscp.lqr import LqrConfig, tracking_gains
+    from jaxscp.scp import ScpEngine
+    from jaxscp.strategies import section
+
+    scenario, nominal = pillar_plan
+    cfg = section.StrategiesConfig(
+        names=("open_loop", "lqr", "tracking_scp_margin"), n_substeps=8, tracking_horizon=2
+    )
+    ctx = SimpleNamespace(
+        study=SimpleNamespace(scenario=scenario),
+        nominal=nominal,
+        engine=ScpEngine(scenario, ScpConfig()),
+    )
+    flights = section.fly_all(ctx, cfg, tracking_gains(scenario, LqrConfig()))
+    for name, flight in flights.items():
+        row = section.flight_row(name, "wind", flight, scenario)
+        path_clear = independent_clearance(flight.path[:, :3]).min()
+        node_clear = independent_clearance(flight.x[:, :3]).min()
+        assert row["status"] == "ok"
+        assert row["min_clearance_path"] == pytest.approx(path_clear, abs=1e-12), name
+        assert row["min_clearance_node"] == pytest.approx(node_clear, abs=1e-12), name
+        assert row["collided"] == (path_clear < 0)
+    assert flights["lqr"].metrics(scenario).collided  # the 1 m/s wind pushes it into a pillar
+    assert not flights["nominal"].metrics(scenario).collided
+
+
+def test_batched_tracking_on_pillars_equals_the_cvxpy_closed_loop(pillar_plan):
+    """The batched ADMM tracking solver linearises each pillar through its own half-space: one
+    flight through a constant wind equals `TrackingScp` (cvxpy + Clarabel) to the solvers'
+    tolerances, and its metrics are the hand formula's."""
+    from jaxscp.closed_loop import constant_wind, fly
+    from jaxscp.config import ScpConfig
+    from jaxscp.montecarlo import tracking
+    from jaxscp.scp import ScpEngine
+    from jaxscp.simulate import substep_maps
+    from jaxscp.strategies.replanning import TrackingScp
+
+    scenario, nominal = pillar_plan
+    scp, S, w = ScpConfig(), 4, np.array([0.0, 1.0, 0.0])
+    plans = tracking.make_plans(scenario, scp, nominal, ("tracking_scp",), 2, 0.0, S)
+    flights = plans["tracking_scp"].fly(jnp.broadcast_to(w, (1, scenario.n_intervals, 1, 3)))
+    strategy = TrackingScp(engine=ScpEngine(scenario, scp), nominal=nominal, horizon=2)
+    ref = fly(strategy, scenario, constant_wind(scenario, w, S), substep_maps(scenario, S))
+    assert ref.status == "ok" and not np.asarray(flights.failed_node[0]) >= 0
+    np.testing.assert_allclose(np.asarray(flights.x[0]), ref.x, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(flights.u_start[0]), ref.u_start, atol=1e-6)
+    m = tracking.sample_metrics(scenario, flights)
+    want = independent_clearance(np.asarray(flights.path[0, :, :3])).min()
+    assert m["min_clearance_path"][0] == pytest.approx(want, abs=1e-12)
+    assert want < 0  # the flight grazes a pillar: the clearance is the pillar's
+
+
+def test_batched_obstacle_rows_of_spheres_are_the_tangent_planes(paper):
+    """Sphere rows: a = n / R, b = 1 + n . c / R, gap = |p - c| - R (R grown by the buffer and
+    the margin), bit for bit; a pillar's are its own half-space, the barrier refused."""
+    from jaxscp.batched.qp import _obstacle_rows
+    from jaxscp.config import ScpConfig
+
+    scenario, scp = paper.scenario, paper.scp
+    p = np.random.default_rng(3).normal(scale=3.0, size=(50, 3))
+    a, b, gap = _obstacle_rows(scenario, scp, p, 0.5)
+    for j, sphere in enumerate(scenario.obstacles):
+        c, R = np.asarray(sphere.center), sphere.radius + scp.clearance_buffer + 0.5
+        d = np.linalg.norm(p - c, axis=1)
+        n = (p - c) / d[:, None]
+        np.testing.assert_array_equal(a[j], n / R)
+        np.testing.assert_array_equal(b[j], 1.0 + n @ c / R)
+        np.testing.assert_array_equal(gap[j], d - R)
+    pillars = pillar_scenario()  # flown in z = 0: the capped pillar's caps are out of reach
+    a, b, gap = _obstacle_rows(pillars, ScpConfig(clearance_buffer=0.1), p, 0.2)
+    for j, (c, R) in {0: ((-5.0, -0.8), 1.8), 2: ((5.0, 0.9), 1.9)}.items():
+        rho = np.hypot(p[:, 0] - c[0], p[:, 1] - c[1])
+        n = np.column_stack([(p[:, 0] - c[0]) / rho, (p[:, 1] - c[1]) / rho, 0 * rho])
+        np.testing.assert_allclose(a[j], n / R, atol=1e-15)
+        np.testing.assert_allclose(b[j], 1.0 + n[:, :2] @ c / R, atol=1e-12)
+        np.testing.assert_allclose(gap[j], rho - R, atol=1e-12)
+    with pytest.raises(ConfigError, match="barrier.*spheres only") as err:
+        _obstacle_rows(pillars, ScpConfig(obstacle_linearization="barrier"), p, 0.0)
+    assert "\n" not in str(err.value)

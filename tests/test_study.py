@@ -167,6 +167,31 @@ def test_overlapping_obstacles_are_named(paper):
     assert "obstacles[0] and [2]" not in hint  # 10.0 m apart
 
 
+def test_overlapping_pillars_are_named_not_refused(paper):
+    """A pillar beside a sphere and another pillar: overlaps by the closed forms (a sphere's
+    distance to the axis less both radii; two pillars' axes and their height ranges)."""
+    from jaxscp.obstacles import Cylinder, Sphere
+
+    scenario = dataclasses.replace(
+        paper.scenario,
+        obstacles=(
+            Cylinder(center=(0.0, 0.0), radius=1.0, z_max=2.0),
+            Sphere(center=(3.0, 0.0, 0.0), radius=1.0),  # 1 m from the pillar
+            Cylinder(center=(0.0, 3.0), radius=1.0, z_min=5.0),  # 1 m from [0], far above
+            Cylinder(center=(-3.0, 0.0), radius=1.0, z_max=0.0),  # 1 m from [0], up to z = 0
+        ),
+    )
+    assert obstacle_hint(scenario, 0.4) == ""
+    hint = obstacle_hint(scenario, 0.6)  # every radius 1.6: 3.2 m > 3 m apart
+    assert "obstacles[0] and [1] (overlapping by 0.2 m)" in hint
+    assert "obstacles[0] and [3] (overlapping by 0.2 m)" in hint
+    assert "[2]" not in hint  # its bottom cap (grown to 4.4 m) is above [0]'s and [3]'s top
+    far = dataclasses.replace(scenario, obstacles=scenario.obstacles[2:])
+    assert obstacle_hint(far, 4.0) == (  # heights [1, inf) and (-inf, 4]: 3 m in common
+        "; note: overlapping obstacles grown by 4 m: obstacles[0] and [1] (overlapping by 3 m)"
+    )
+
+
 # The [wind] table: one place, one syntax.
 
 

@@ -17,7 +17,7 @@ penalties) and g is separable over row blocks, each with a closed-form prox:
     obs    a . p near an obstacle, nodes and inner     w_slack max(0, b - .)^2 (closed form)
            points
 
-Rows that cannot matter at the reference (a bound or an inflated sphere farther than `reach`)
+Rows that cannot matter at the reference (a bound or a grown obstacle farther than `reach`)
 are left out of the solve and checked at its solution instead: if they hold there, the solution
 is optimal for the full problem (leaving out a term that is zero at the optimum, or a constraint
 that holds there, does not move it); if not, the sample is flagged. Rows on X_0, U_0 alone are
@@ -47,8 +47,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxscp.config import Scenario, ScpConfig
+from jaxscp.config import ConfigError, Scenario, ScpConfig
 from jaxscp.dynamics import NU, NX, foh_map, intra_interval_maps
+from jaxscp.obstacles import DEGENERATE, Cylinder
 
 BIG = 1.0e20  # bound of an inactive row
 NT = NX + NU  # per-sample data theta = (x_obs, u_prev)
@@ -163,25 +164,37 @@ def _obstacle_rows(
     scenario: Scenario, config: ScpConfig, p_ref: np.ndarray, margin: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Linearised rows a . p >= b (J, n_points, 3), (J, n_points) about positions p_ref, and
-    the reference's clearance to each inflated sphere (J, n_points)."""
+    the reference's signed distance to each grown obstacle (J, n_points): every obstacle
+    grown by the clearance buffer and `margin` and seen from the state box's heights, its own
+    half-space, as `jaxscp.scp.ConvexSubproblem` linearises it."""
+    slab = (scenario.x_min[2], scenario.x_max[2])  # m, the heights the state box allows
     a_all, b_all, gap = [], [], []
-    for sphere in scenario.obstacles:
-        center = np.asarray(sphere.center, dtype=float)
-        R = sphere.radius + config.clearance_buffer + margin
-        diff = p_ref - center
-        dist = np.linalg.norm(diff, axis=1)
-        if np.any(dist < 1e-9 * R):  # scp.py's tie-break needs x_obs; a nominal never gets here
-            raise ValueError("batched tracking solver: a reference point is an obstacle centre")
-        normal = diff / dist[:, None]
-        if config.obstacle_linearization == "signed_distance":
-            a = normal / R
-            b = 1.0 + normal @ center / R
+    for j, obstacle in enumerate(scenario.obstacles):
+        grown = obstacle.inflated(config.clearance_buffer).inflated(margin)
+        grown = grown.seen_from_slab(*slab)
+        if isinstance(grown, Cylinder):
+            axis = np.asarray(grown.center, dtype=float)
+            dist = np.linalg.norm(p_ref[:, :2] - axis, axis=1)
         else:
-            a = 2.0 * diff / R**2
+            dist = np.linalg.norm(p_ref - np.asarray(grown.center, dtype=float), axis=1)
+        if np.any(dist < DEGENERATE * grown.radius):  # scp.py's tie-break needs x_obs; a
+            raise ValueError(  # nominal never gets here
+                "batched tracking solver: a reference point is on an obstacle's centre or axis"
+            )
+        if config.obstacle_linearization == "signed_distance":
+            a, b = grown.halfspace(p_ref)
+        elif isinstance(grown, Cylinder):
+            raise ConfigError(
+                f"scp.obstacle_linearization: 'barrier' is defined for spheres only, "
+                f"obstacles[{j}] is a cylinder"
+            )
+        else:
+            center, R = np.asarray(grown.center, dtype=float), grown.radius
+            a = 2.0 * (p_ref - center) / R**2
             b = 1.0 - dist**2 / R**2 + np.sum(a * p_ref, axis=1)
         a_all.append(a)
         b_all.append(b)
-        gap.append(dist - R)
+        gap.append(grown.signed_distance(p_ref))
     J, n = len(scenario.obstacles), len(p_ref)
     return (
         np.array(a_all).reshape(J, n, 3),

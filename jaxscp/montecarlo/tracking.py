@@ -31,7 +31,7 @@ import numpy as np
 from jaxscp.batched.qp import AdmmSettings, QpData
 from jaxscp.batched.tracking import TrackingFlights, fly_sharded, tracking_problems
 from jaxscp.config import Scenario, ScpConfig
-from jaxscp.metrics import flight_metrics
+from jaxscp.metrics import flight_metrics, sphere_arrays
 from jaxscp.simulate import SubstepMaps, substep_maps
 from jaxscp.trajectory import Trajectory
 
@@ -51,9 +51,11 @@ def expand_wind(wind: jax.Array, n_substeps: int) -> jax.Array:
     return jnp.repeat(jnp.asarray(wind, dtype=jnp.float64), n_substeps // P, axis=2)
 
 
-@partial(jax.jit, static_argnames=("dt",))
-def _metrics(flights: TrackingFlights, centers, radii, x_final, dt: float):
-    m = jax.vmap(flight_metrics, in_axes=(0, 0, 0, 0, None, None, None, None))(
+@partial(jax.jit, static_argnames=("dt", "cylinders"))
+def _metrics(flights: TrackingFlights, centers, radii, x_final, dt: float, cylinders=()):
+    m = jax.vmap(
+        partial(flight_metrics, cylinders=cylinders), in_axes=(0, 0, 0, 0, None, None, None, None)
+    )(
         flights.x,
         flights.u_start,
         flights.u_end,
@@ -70,12 +72,14 @@ def _metrics(flights: TrackingFlights, centers, radii, x_final, dt: float):
 def sample_metrics(scenario: Scenario, flights: TrackingFlights) -> dict[str, np.ndarray]:
     """Per-sample metrics (n,) of batched tracking flights, with the keys of
     `rollout.SampleMetrics` (containment ratios 0: no funnel) plus the solver's flags."""
+    centers, radii = sphere_arrays(scenario)
     m, flagged_nodes = _metrics(
         flights,
-        jnp.asarray(scenario.centers, dtype=jnp.float64),
-        jnp.asarray(scenario.radii, dtype=jnp.float64),
+        jnp.asarray(centers, dtype=jnp.float64),
+        jnp.asarray(radii, dtype=jnp.float64),
         jnp.asarray(scenario.x_final, dtype=jnp.float64),
         float(scenario.dt),
+        cylinders=scenario.cylinders,
     )
     out = {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
     n = len(out["fuel"])
