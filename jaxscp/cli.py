@@ -113,6 +113,12 @@ def _parser() -> argparse.ArgumentParser:
     check.add_argument(
         "study", type=Path, nargs="+", help="study TOML file(s), e.g. studies/paper.toml"
     )
+    check.add_argument(
+        "--strategies",
+        action="store_true",
+        help="also print the strategies each section flies (jaxscp.registry): their family and, "
+        "in the Monte Carlo, how it flies them (policy, batched, executor)",
+    )
 
     schema = sub.add_parser(
         "schema",
@@ -469,8 +475,10 @@ def _sample_number(text: str) -> int:
         raise CliError(f"--sample: a sample number or 'adversarial', got {text!r}") from None
 
 
-def _check(paths: list[Path]) -> int:
-    """`ok: <name> (...)` per valid study; one error line per invalid one (status 2)."""
+def _check(paths: list[Path], strategies: bool = False) -> int:
+    """`ok: <name> (...)` per valid study, with `strategies` a line per section that flies
+    strategies; one error line per invalid one (status 2)."""
+    from jaxscp import registry
     from jaxscp.config import ConfigError
 
     status = 0
@@ -487,6 +495,10 @@ def _check(paths: list[Path]) -> int:
             continue
         sections = ", ".join(study.sections) or "none"
         print(f"ok: {study.name} ({path}; sections: {sections})")
+        if strategies:
+            for section, names in registry.chosen(study.sections).items():
+                described = ", ".join(registry.describe(n, section) for n in names)
+                print(f"  {section}: {described}")
     return status
 
 
@@ -516,7 +528,7 @@ def _command(args: argparse.Namespace) -> int:
 
     try:
         if args.command == "check":
-            return _check(args.study)
+            return _check(args.study, args.strategies)
         if args.command == "schema":
             if args.markdown:
                 print(schema.markdown(), end="")

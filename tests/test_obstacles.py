@@ -437,3 +437,17 @@ def test_batched_obstacle_rows_of_spheres_are_the_tangent_planes(paper):
     with pytest.raises(ConfigError, match="barrier.*spheres only") as err:
         _obstacle_rows(pillars, ScpConfig(obstacle_linearization="barrier"), p, 0.0)
     assert "\n" not in str(err.value)
+
+
+def test_monte_carlo_refuses_receding_scp_on_pillars_before_any_work():
+    """Its closed loops (cvxpy metrics, the batched receding solver) read Scenario.centers:
+    refused in one line naming the strategies and the obstacle, at validation."""
+    from jaxscp.montecarlo import section
+
+    cfg = section.MonteCarloConfig(strategies=("lqr", "tracking_scp", "receding_scp_warc"))
+    with pytest.raises(ConfigError, match=r"receding_scp_warc .*obstacles\[0\] is a cyl") as err:
+        section.validate(cfg, pillar_scenario())
+    assert "\n" not in str(err.value)
+    section.validate(
+        dataclasses.replace(cfg, strategies=("lqr", "tracking_scp")), pillar_scenario()
+    )

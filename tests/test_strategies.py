@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 import scipy.linalg
 
+from jaxscp import registry
 from jaxscp.closed_loop import constant_wind, fly
 from jaxscp.dynamics import foh_map, zoh_map
 from jaxscp.lqr import LqrConfig, riccati_gains, tracking_gains
@@ -86,7 +87,7 @@ def test_lqr_closed_loop_is_stable(paper):
     assert np.max(np.abs(np.linalg.eigvals(step.A - step.B @ K[0]))) < 1.0
 
 
-@pytest.mark.parametrize("name", section.STRATEGY_NAMES)
+@pytest.mark.parametrize("name", registry.names("strategies"))
 def test_zero_wind_reproduces_the_nominal_flight(paper, nominal, ctx, cfg, gains, name):
     scenario = paper.scenario
     maps = substep_maps(scenario, S)

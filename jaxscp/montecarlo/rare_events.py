@@ -42,11 +42,12 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from jaxscp import registry
 from jaxscp.config import ConfigError, Scenario, axis_indices, check_wind_axes
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import importance, rollout, stats, stream
 from jaxscp.montecarlo.section import certificate_covers, named_key
-from jaxscp.montecarlo.tracking import TRACKING_STRATEGIES, make_plans
+from jaxscp.montecarlo.tracking import make_plans
 from jaxscp.wind import WIND_CLASSES, WindSpec, sample_wind
 
 log = logging.getLogger("jaxscp")
@@ -90,6 +91,7 @@ def _check_classes(classes: tuple[str, ...], field: str) -> None:
         raise ConfigError(f"{field}: names must be unique")
 
 
+TRACKING_STRATEGIES = registry.names(montecarlo="batched")  # jaxscp.registry
 IS_ONLY_STRATEGIES = ("funnel", *TRACKING_STRATEGIES)
 
 

@@ -52,7 +52,6 @@ from jaxscp.simulate import SubstepMaps, substep_maps
 from jaxscp.strategies.replanning import RecedingScp
 from jaxscp.trajectory import Trajectory
 
-RECEDING_STRATEGIES = ("receding_scp", "receding_scp_halfspace", "receding_scp_warc")
 BACKENDS = ("batched", "cvxpy")
 DEFAULT_SETTINGS = RecedingSettings()
 TASK_SAMPLES = 8  # flights per executor task: amortises pickling, keeps the workers balanced

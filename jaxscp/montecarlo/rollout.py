@@ -17,8 +17,9 @@ collision verdicts are exact for every flight.
 
 A policy gives the correction added to the nominal ramp from the deviation eta_k = x_k - x_nom_k
 observed at node k. Policies are pytrees with `node_inputs()` (arrays with a leading node axis,
-scanned) and `correction(inputs_k, eta) -> (du_start, du_end)` on scalar components; new
-vmappable strategies register a builder in `POLICIES`.
+scanned) and `correction(inputs_k, eta) -> (du_start, du_end)` on scalar components; a new
+vmappable strategy is an entry of `jaxscp.registry` (montecarlo "policy") with its builder in
+`POLICIES`.
 """
 
 from __future__ import annotations
@@ -851,8 +852,8 @@ def _funnel(src: PolicySource, dtype: Any) -> LinearFeedback:
     return LinearFeedback(gains=jnp.asarray(src.funnel.gains, dtype))
 
 
-# Vmappable strategies: name -> builder(source, dtype) -> Policy. Batched-solver strategies
-# (tracking_scp, tracking_scp_margin) register here once they exist.
+# The builders of the registry's vmapped strategies (`jaxscp.registry`, montecarlo "policy"):
+# name -> builder(source, dtype) -> Policy.
 POLICIES: dict[str, Callable[[PolicySource, Any], Policy]] = {
     "open_loop": _open_loop,
     "lqr": _lqr,

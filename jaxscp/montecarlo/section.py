@@ -1,24 +1,25 @@
 """The `[montecarlo]` study section: every vmapped strategy through the same sampled winds.
 
-The linear-feedback strategies of `rollout.POLICIES` fly all `samples` of each wind class; the
-batched-solver strategies `tracking_scp` and `tracking_scp_margin` (`montecarlo.tracking`) fly
-the first `tracking_samples` of the same batch. Their rows carry the solver columns
-`solver_flagged` (samples with a node whose solve was infeasible or unconverged) and
-`solver_flagged_nodes`; those columns are in the summary whenever a tracking strategy is, and
-empty for the strategies without a solver. There is no gradient through the ADMM iterations,
-so the tracking strategies' adversarial column comes from a cross-entropy search over wind
-profiles (`montecarlo.falsify`, `falsify_population` x `falsify_iterations` flights), reported
-in the manifest beside random sampling with the same number of flights.
+The strategies are those of `jaxscp.registry` that the Monte Carlo flies, each as its entry
+says. The linear-feedback policies (`policy`: open_loop, lqr, funnel) fly all `samples` of each
+wind class; the batched-solver strategies (`batched`: `tracking_scp` and `tracking_scp_margin`,
+`montecarlo.tracking`) fly the first `tracking_samples` of the same batch. Their rows carry the
+solver columns `solver_flagged` (samples with a node whose solve was infeasible or unconverged)
+and `solver_flagged_nodes`; those columns are in the summary whenever a tracking strategy is,
+and empty for the strategies without a solver. There is no gradient through the ADMM
+iterations, so the tracking strategies' adversarial column comes from a cross-entropy search
+over wind profiles (`montecarlo.falsify`, `falsify_population` x `falsify_iterations` flights),
+reported in the manifest beside random sampling with the same number of flights.
 
-`receding_scp`, `receding_scp_halfspace` (wall `receding_wall_normal . p <= receding_wall_offset`)
-and `receding_scp_warc` (`montecarlo.receding`: the SCP re-solved at every node) fly the first
-`receding_samples` of the same batch, with cvxpy through an executor (`receding_backend =
-"cvxpy"`: a local pool of `workers` processes, or the `dask.distributed` scheduler that
-`scheduler` (or `jaxscp run --scheduler`) names, connected before the study does any work,
-`prepare`) or with the batched JAX solver (`"batched"`). Their rows carry the same solver
-columns (present whenever a tracking or receding strategy is); no adversarial search for them
-either. The executor changes how fast, never what: the table is the same whichever executor
-flew the samples.
+The `executor` strategies `receding_scp`, `receding_scp_halfspace` (wall
+`receding_wall_normal . p <= receding_wall_offset`) and `receding_scp_warc`
+(`montecarlo.receding`: the SCP re-solved at every node) fly the first `receding_samples` of the
+same batch, with cvxpy through an executor (`receding_backend = "cvxpy"`: a local pool of
+`workers` processes, or the `dask.distributed` scheduler that `scheduler` (or `jaxscp run
+--scheduler`) names, connected before the study does any work, `prepare`) or with the batched
+JAX solver (`"batched"`). Their rows carry the same solver columns (present whenever a tracking
+or receding strategy is); no adversarial search for them either. The executor changes how
+fast, never what: the table is the same whichever executor flew the samples.
 """
 
 from __future__ import annotations
@@ -39,10 +40,13 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from jaxscp import registry
 from jaxscp.config import W_MAX_LIMIT, ConfigError, Scenario, axis_indices, check_wind_axes
 from jaxscp.executor import check_address, open_executor
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import adversarial, compare, receding, rollout, stats, tracking
+from jaxscp.obstacles import Sphere
+from jaxscp.registry import TRACKING_HORIZON, TRACKING_MARGIN
 from jaxscp.scp import HalfSpace
 from jaxscp.wind import PER_INTERVAL, WIND_CLASSES, WindSpec, sample_wind
 
@@ -53,7 +57,7 @@ log = logging.getLogger("jaxscp")
 class MonteCarloConfig:
     """Samples, wind and strategies of a Monte Carlo evaluation."""
 
-    strategies: tuple[str, ...] = ("open_loop", "lqr")  # rollout.POLICIES, tracking strategies
+    strategies: tuple[str, ...] = ("open_loop", "lqr")  # of jaxscp.registry, in this order
     wind_classes: tuple[str, ...] = ("constant", "piecewise_interval", "bang_bang")
     samples: int = 1000  # per strategy and wind class
     w_max: float = 1.0  # m/s (drift) or m/s^2 (force), bound on ||w(t)||_2
@@ -71,8 +75,8 @@ class MonteCarloConfig:
     falsify_population: int = 128  # tracking strategies: winds per cross-entropy iteration
     falsify_iterations: int = 15  # cross-entropy iterations (0: no search)
     figure_samples: int = 40  # flights drawn per strategy
-    tracking_horizon: int = 2  # intervals per tracking subproblem (tracking_scp*)
-    tracking_margin: float = 1.0  # m, added to every radius by tracking_scp_margin
+    tracking_horizon: int = TRACKING_HORIZON  # intervals per tracking subproblem (tracking_scp*)
+    tracking_margin: float = TRACKING_MARGIN  # m, added to every radius by tracking_scp_margin
     tracking_samples: int = 1000  # per wind class: the first of the same `samples`
     receding_samples: int = 100  # per wind class (receding_scp): the first of the same `samples`
     scheduler: str = ""  # dask.distributed scheduler for receding_scp, tcp://HOST:PORT; "": local
@@ -113,12 +117,7 @@ class MonteCarloConfig:
             )
         if not self.strategies:
             raise ConfigError("strategies: must name at least one strategy")
-        known = (*rollout.POLICIES, *tracking.TRACKING_STRATEGIES, *receding.RECEDING_STRATEGIES)
-        for s in self.strategies:
-            if s not in known:
-                raise ConfigError(f"strategies: unknown strategy {s!r} (known: {', '.join(known)})")
-        if len(set(self.strategies)) != len(self.strategies):
-            raise ConfigError("strategies: names must be unique")
+        registry.check_names(self.strategies, "montecarlo", "strategies")
         if self.tracking_strategies and self.tracking_samples > self.samples:
             raise ConfigError(
                 f"tracking_samples: must be <= samples ({self.samples}), got "
@@ -150,12 +149,12 @@ class MonteCarloConfig:
     @property
     def tracking_strategies(self) -> tuple[str, ...]:
         """The batched-solver strategies among `strategies`."""
-        return tuple(s for s in self.strategies if s in tracking.TRACKING_STRATEGIES)
+        return self._flown_as("batched")
 
     @property
     def receding_strategies(self) -> tuple[str, ...]:
         """The receding-horizon strategies among `strategies` (the executor or batched)."""
-        return tuple(s for s in self.strategies if s in receding.RECEDING_STRATEGIES)
+        return self._flown_as("executor")
 
     @property
     def executor_strategies(self) -> tuple[str, ...]:
@@ -164,8 +163,11 @@ class MonteCarloConfig:
 
     @property
     def linear_strategies(self) -> tuple[str, ...]:
-        """The linear-feedback strategies (rollout.POLICIES) among `strategies`."""
-        return tuple(s for s in self.strategies if s in rollout.POLICIES)
+        """The linear-feedback strategies (vmapped policies) among `strategies`."""
+        return self._flown_as("policy")
+
+    def _flown_as(self, how: registry.MonteCarloPath) -> tuple[str, ...]:
+        return tuple(s for s in self.strategies if registry.STRATEGIES[s].montecarlo == how)
 
     @property
     def axes(self) -> tuple[int, ...]:
@@ -261,6 +263,13 @@ def validate(cfg: MonteCarloConfig, scenario: Scenario) -> None:
     if cfg.receding_strategies and not jax.config.jax_enable_x64:
         raise ConfigError(
             "montecarlo.strategies: receding_scp needs jax_enable_x64 (float64, set by the CLI)"
+        )
+    cylinders = [j for j, o in enumerate(scenario.obstacles) if not isinstance(o, Sphere)]
+    if cfg.receding_strategies and cylinders:
+        raise ConfigError(
+            f"montecarlo.strategies: the Monte Carlo flies {', '.join(cfg.receding_strategies)} "
+            f"with sphere obstacles only (its receding closed loops read Scenario.centers), but "
+            f"scenario.obstacles[{cylinders[0]}] is a cylinder"
         )
 
 

@@ -1,7 +1,7 @@
 """`tracking_scp` and `tracking_scp_margin` as Monte Carlo strategies: the batched ADMM closed
 loop of `jaxscp.batched.tracking` flown through the sampled winds, measured by the metrics module.
 
-Unlike the linear-feedback policies of `rollout.POLICIES` these solve a convex subproblem per
+Unlike the linear-feedback policies of `rollout` these solve a convex subproblem per
 node and sample (a few thousand closed-loop samples per second on 2 CPU cores), so they fly only
 the first `tracking_samples` samples of each wind class's batch, the very winds every other
 strategy meets there. Per-sample metrics are `jaxscp.metrics.flight_metrics` (vmapped) of the
@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxscp import registry
 from jaxscp.batched.qp import AdmmSettings, QpData
 from jaxscp.batched.tracking import TrackingFlights, fly_sharded, tracking_problems
 from jaxscp.config import Scenario, ScpConfig
@@ -35,8 +36,6 @@ from jaxscp.metrics import flight_metrics, sphere_arrays
 from jaxscp.simulate import SubstepMaps, substep_maps
 from jaxscp.trajectory import Trajectory
 
-# Monte Carlo name -> whether the [montecarlo] table's tracking_margin inflates the radii.
-TRACKING_STRATEGIES = {"tracking_scp": False, "tracking_scp_margin": True}
 DEFAULT_SETTINGS = AdmmSettings()
 FLAG_COLUMNS = ("solver_flagged", "solver_flagged_nodes")  # added to the summary
 _COMPILED: set[tuple] = set()  # closed loops this process has flown: they compile no more
@@ -123,11 +122,12 @@ def make_plans(
     n_substeps: int,
     settings: AdmmSettings = DEFAULT_SETTINGS,
 ) -> dict[str, TrackingPlan]:
-    """The plans of the tracking strategies `names` (`tracking_scp` flies margin 0)."""
+    """The plans of the tracking strategies `names`, `margin` (m) added to every radius for
+    those whose registry entry says `margin` (`tracking_scp` flies margin 0)."""
     maps = substep_maps(scenario, n_substeps)
     plans = {}
     for name in names:
-        r = margin if TRACKING_STRATEGIES[name] else 0.0
+        r = margin if registry.STRATEGIES[name].margin else 0.0
         plans[name] = TrackingPlan(
             name=name,
             horizon=horizon,

@@ -10,9 +10,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from jaxscp import registry
 from jaxscp.closed_loop import Flight, Strategy, constant_wind, fly
 from jaxscp.config import ConfigError, Scenario
 from jaxscp.lqr import tracking_gains
+from jaxscp.registry import TRACKING_HORIZON, TRACKING_MARGIN
 from jaxscp.scp import HalfSpace, ScpEngine
 from jaxscp.simulate import substep_maps
 from jaxscp.strategies.feedback import Lqr, OpenLoop
@@ -21,15 +23,6 @@ from jaxscp.trajectory import Trajectory
 
 log = logging.getLogger("jaxscp")
 
-STRATEGY_NAMES = (
-    "open_loop",
-    "lqr",
-    "receding_scp",
-    "receding_scp_halfspace",
-    "receding_scp_warc",
-    "tracking_scp",
-    "tracking_scp_margin",
-)
 ROW_COLUMNS = (
     "strategy",
     "wind",
@@ -50,22 +43,16 @@ ROW_COLUMNS = (
 class StrategiesConfig:
     """Which strategies to fly, the wind they meet, and their settings."""
 
-    names: tuple[str, ...] = STRATEGY_NAMES
+    names: tuple[str, ...] = registry.names("strategies")
     wind: tuple[float, float, float] = (0.0, 1.0, 0.0)  # m/s (drift) or m/s^2 (force)
     n_substeps: int = 20  # simulator sub-steps per interval
-    tracking_horizon: int = 1  # intervals per tracking subproblem
-    tracking_margin: float = 1.0  # m, added to every radius by tracking_scp_margin
+    tracking_horizon: int = TRACKING_HORIZON  # intervals per tracking subproblem
+    tracking_margin: float = TRACKING_MARGIN  # m, added to every radius by tracking_scp_margin
     wall_normal: tuple[float, float, float] = (0.0, 1.0, 0.0)  # soft wall normal . p <= offset
     wall_offset: float = 2.0  # m
 
     def __post_init__(self) -> None:
-        for name in self.names:
-            if name not in STRATEGY_NAMES:
-                raise ConfigError(
-                    f"names: unknown strategy {name!r} (known: {', '.join(STRATEGY_NAMES)})"
-                )
-        if len(set(self.names)) != len(self.names):
-            raise ConfigError("names: a strategy is listed twice")
+        registry.check_names(self.names, "strategies", "names")
         if self.n_substeps < 1:
             raise ConfigError(f"n_substeps: must be >= 1, got {self.n_substeps}")
         if self.tracking_horizon < 1:
@@ -95,9 +82,17 @@ def validate(cfg: StrategiesConfig, scenario: Scenario) -> None:
 
 
 def build(name: str, ctx: Any, cfg: StrategiesConfig, gains: np.ndarray) -> Strategy:
-    """The strategy called `name` for the study in `ctx`."""
+    """The strategy called `name` (one of `registry.names("strategies")`) for the study in
+    `ctx`."""
     nominal, engine = ctx.nominal, ctx.engine
     wall = HalfSpace(normal=cfg.wall_normal, offset=cfg.wall_offset)
+
+    def tracking() -> TrackingScp:
+        margin = cfg.tracking_margin if registry.STRATEGIES[name].margin else 0.0
+        return TrackingScp(
+            engine=engine, nominal=nominal, horizon=cfg.tracking_horizon, margin=margin, name=name
+        )
+
     return {
         "open_loop": lambda: OpenLoop(nominal=nominal),
         "lqr": lambda: Lqr(nominal=nominal, gains=gains),
@@ -108,16 +103,8 @@ def build(name: str, ctx: Any, cfg: StrategiesConfig, gains: np.ndarray) -> Stra
         "receding_scp_warc": lambda: RecedingScp(
             engine=engine, nominal=nominal, warc=True, name="receding_scp_warc"
         ),
-        "tracking_scp": lambda: TrackingScp(
-            engine=engine, nominal=nominal, horizon=cfg.tracking_horizon
-        ),
-        "tracking_scp_margin": lambda: TrackingScp(
-            engine=engine,
-            nominal=nominal,
-            horizon=cfg.tracking_horizon,
-            margin=cfg.tracking_margin,
-            name="tracking_scp_margin",
-        ),
+        "tracking_scp": tracking,
+        "tracking_scp_margin": tracking,
     }[name]()
 
 
@@ -222,7 +209,7 @@ def run(ctx: Any, cfg: StrategiesConfig) -> dict:
         scenario, paths, figures / "strategies_xy.png", f"All strategies, wind {wind_label}"
     )
     for name in cfg.names:
-        margin = cfg.tracking_margin if name == "tracking_scp_margin" else 0.0
+        margin = cfg.tracking_margin if registry.STRATEGIES[name].margin else 0.0
         flights_figure(
             scenario,
             {"nominal (no wind)": flights["nominal"].path, name: flights[name].path},
