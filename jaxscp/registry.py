@@ -126,20 +126,20 @@ def names(
     )
 
 
-def check_names(chosen: Iterable[str], section: Section, field: str) -> None:
+def check_names(listed: Iterable[str], section: Section, field: str) -> None:
     """ConfigError naming `field` unless every name is a strategy `section` flies, once."""
     from jaxscp.config import ConfigError
 
-    chosen = tuple(chosen)
+    listed = tuple(listed)
     known = names(section)
-    for name in chosen:
+    for name in listed:
         if name not in known:
             elsewhere = STRATEGIES[name].sections if name in STRATEGIES else ()
             where = f"; {name!r} flies in [{', '.join(elsewhere)}] only" if elsewhere else ""
             raise ConfigError(
                 f"{field}: unknown strategy {name!r} (known: {', '.join(known)}){where}"
             )
-    if len(set(chosen)) != len(chosen):
+    if len(set(listed)) != len(listed):
         raise ConfigError(f"{field}: a strategy is listed twice")
 
 
@@ -161,18 +161,3 @@ def describe(name: str, section: Section) -> str:
     info = STRATEGIES[name]
     how = f", {info.montecarlo}" if section == "montecarlo" else ""
     return f"{name} ({info.family}{how})"
-
-
-def markdown_table() -> str:
-    """The registry as a Markdown table: name, family, sections, Monte Carlo path, what."""
-    rows = [
-        "| strategy | family | sections | Monte Carlo | what it commands |",
-        "|---|---|---|---|---|",
-    ]
-    for info in STRATEGIES.values():
-        sections = ", ".join(f"[{s}]" for s in info.sections)
-        rows.append(
-            f"| `{info.name}` | {info.family} | {sections} | {info.montecarlo or '-'} | "
-            f"{info.description} |"
-        )
-    return "\n".join(rows)

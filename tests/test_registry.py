@@ -100,8 +100,6 @@ def test_entries_are_well_formed():
         assert set(info.sections) <= set(registry.SECTION_FIELDS)
         assert (info.montecarlo is None) == ("montecarlo" not in info.sections)
         assert not info.margin or info.family == "tracking SCP"
-    table = registry.markdown_table().splitlines()
-    assert len(table) == 2 + len(registry.STRATEGIES)
 
 
 def test_check_lists_each_sections_strategies_from_the_registry(capsys):
