@@ -70,18 +70,20 @@ class RecedingSettings:
     rho_fuel: float = 1.0
     rho_trust: float = 1.0
     rho_box: float = 10.0  # (1.0 stalls where a plan rides a state bound)
-    rho_obs: float = 1.0e2
+    rho_obs: float = 30.0  # (100: 18 % more rounds per flight on the paper's winds)
     rho_wall: float = 1.0e2
     alpha: float = 1.6  # over-relaxation
-    iterations: int = 40  # ADMM iterations per subproblem (warm-started)
-    polish_steps: int = 6  # Newton steps per polish chain (two chains)
-    retry_rounds: int = 100  # more rounds before a subproblem fails (one WARC subproblem
-    # needed ~400 iterations)
+    iterations: int = 60  # ADMM iterations per round (warm-started)
+    polish_steps: int = 3  # Newton steps per polish chain (two chains) on a first round; the
+    # polish runs until every sample of a chunk is within tolerance, so they cost every sample
+    retry_polish_steps: int = 6  # on later rounds (3 leaves some last-node WARC subproblems
+    # unsolved)
+    retry_rounds: int = 66  # more rounds before a subproblem fails (~4,000 ADMM iterations)
     sigma: float = 1.0e7  # augmented-Lagrangian penalty of the polish's equalities
     eps_abs: float = 1.0e-9
     eps_rel: float = 1.0e-9
     feas_tol: float = 1.0e-7  # observed state against its box
-    chunk: int = 100  # samples per vmapped chunk
+    chunk: int = 64  # samples per vmapped chunk
 
 
 @jax.tree_util.register_dataclass
@@ -654,8 +656,8 @@ def _keep_better(best, x, y, score):
     )
 
 
-def _polish(plant, st, x, y, s: RecedingSettings, best):
-    P = s.polish_steps
+def _polish(plant, st, x, y, s: RecedingSettings, best, P):
+    """Two chains of P Newton steps from (x, y), until a pair within tolerance; the best."""
 
     def step(carry):
         j, xp, yp, best, _ = carry
@@ -738,7 +740,8 @@ def qp_round(plant: Plant, st: Stages, qp: Qp, s: RecedingSettings) -> Qp:
     z, y = jax.lax.fori_loop(0, s.iterations, iterate, (qp.z, qp.y))
     x = x_step(z, y)
     best = _keep_better((qp.best_x, qp.best_y, qp.best_score), x, y, _score(plant, st, x, y, s))
-    best_x, best_y, score = _polish(plant, st, x, y, s, best)
+    P = jnp.where(qp.rounds == 0, s.polish_steps, s.retry_polish_steps)
+    best_x, best_y, score = _polish(plant, st, x, y, s, best, P)
     return Qp(z=z, y=y, best_x=best_x, best_y=best_y, best_score=score, rounds=qp.rounds + 1)
 
 
