@@ -263,37 +263,44 @@ def evaluate_batched(
     maps = substep_maps(scenario, n_substeps)
     metrics: dict[str, dict[str, np.ndarray]] = {}
     counts = np.zeros(len(STATUSES), int)
-    kept = np.zeros((0, 0, 3))
-    for c, (wind_class, w) in enumerate(winds.items()):
-        wind = np.repeat(np.asarray(w, np.float64), n_substeps // np.shape(w)[2], axis=2)
-        flights = batched_receding_flights(
-            scenario, scp, nominal, wind, maps, settings, walls=tuple(walls), warc=warc
-        )
-        m = _metrics(
-            flights.x,
-            flights.u_start,
-            flights.u_end,
-            flights.path[..., :3],
-            jnp.asarray(scenario.centers, dtype=jnp.float64),
-            jnp.asarray(scenario.radii, dtype=jnp.float64),
-            jnp.asarray(scenario.x_final, dtype=jnp.float64),
-            float(scenario.dt),
-        )
-        out = {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
-        status = np.asarray(flights.status)
-        flagged = status != OK
-        n = len(status)
-        out["saturated"] = np.asarray(flights.saturated)
-        out["ratio_max"] = np.zeros(n)
-        out["ratio_peak_node"] = np.zeros(n, np.int32)
-        out["ratio_max_after_start"] = np.zeros(n)
-        out["solver_flagged"] = flagged.any(axis=1)
-        out["flagged_nodes"] = flagged.sum(axis=1)
-        out["failed_node"] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
-        metrics[wind_class] = out
-        counts += np.bincount(status.ravel(), minlength=len(STATUSES))
-        if c == 0 and keep_paths:
-            kept = np.asarray(flights.path[:keep_paths, :, :3])
+    # Every class's winds in one batch, so that the chunks are full.
+    sizes = [len(w) for w in winds.values()]
+    wind = np.concatenate(
+        [
+            np.repeat(np.asarray(w, np.float64), n_substeps // np.shape(w)[2], axis=2)
+            for w in winds.values()
+        ]
+    )
+    flights = batched_receding_flights(
+        scenario, scp, nominal, wind, maps, settings, walls=tuple(walls), warc=warc
+    )
+    m = _metrics(
+        flights.x,
+        flights.u_start,
+        flights.u_end,
+        flights.path[..., :3],
+        jnp.asarray(scenario.centers, dtype=jnp.float64),
+        jnp.asarray(scenario.radii, dtype=jnp.float64),
+        jnp.asarray(scenario.x_final, dtype=jnp.float64),
+        float(scenario.dt),
+    )
+    every = {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
+    status = np.asarray(flights.status)
+    flagged = status != OK
+    every["saturated"] = np.asarray(flights.saturated)
+    every["ratio_max"] = np.zeros(len(status))
+    every["ratio_peak_node"] = np.zeros(len(status), np.int32)
+    every["ratio_max_after_start"] = np.zeros(len(status))
+    every["solver_flagged"] = flagged.any(axis=1)
+    every["flagged_nodes"] = flagged.sum(axis=1)
+    every["failed_node"] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
+    bounds = np.cumsum([0, *sizes])
+    for c, wind_class in enumerate(winds):
+        part = slice(bounds[c], bounds[c + 1])
+        metrics[wind_class] = {k: v[part] for k, v in every.items()}
         if on_sample is not None:
-            on_sample(n)
+            on_sample(sizes[c])
+    counts += np.bincount(status.ravel(), minlength=len(STATUSES))
+    first = min(keep_paths, sizes[0])  # the first class's
+    kept = np.asarray(flights.path[:first, :, :3]) if first else np.zeros((0, 0, 3))
     return metrics, kept, {STATUSES[i]: int(k) for i, k in enumerate(counts) if k}
