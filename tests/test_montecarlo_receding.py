@@ -310,3 +310,41 @@ def test_a_task_hands_its_warnings_back(small, monkeypatch):
         receding.evaluate(ex, study.scenario, study.scp, nominal, {"constant": w}, S)
     messages = [str(c.message) for c in caught]
     assert messages.count("Solution may be inaccurate.") == 2  # once per flight
+
+
+def test_receding_clearance_score_equals_the_cvxpy_flights(small):
+    """The falsifier's black-box score of a receding variant (the batched solver) gives each
+    wind's min path clearance as the cvxpy engine's closed loop flies it (1e-4 m)."""
+    study, nominal = small
+    scenario, cfg = study.scenario, mc_config()
+    score = receding.clearance_score(scenario, study.scp, nominal, S, warc=True)
+    engine = ScpEngine(scenario, study.scp)
+    maps = substep_maps(scenario, S)
+    for wind_class in ("constant", "bang_bang"):  # one wind per interval; S per interval
+        w = winds(cfg, scenario, wind_class, 2)
+        ref = [
+            fly(RecedingScp(engine=engine, nominal=nominal, warc=True), scenario, wi, maps)
+            .metrics(scenario)
+            .min_clearance_path
+            for wi in tracking.expand_wind(w, S)
+        ]
+        np.testing.assert_allclose(score(w), ref, atol=1e-4)
+
+
+@pytest.mark.slow  # ~15 s: the batched solver compiled for the search's population
+def test_batched_receding_rows_get_the_cross_entropy_worst(small, tmp_path):
+    """With the batched backend a receding row's adversarial column is the cross-entropy
+    search's worst flight, which the manifest reports beside random sampling."""
+    cfg = mc_config(
+        strategies=["receding_scp_warc"],
+        receding_backend="batched",
+        receding_falsify_population=4,
+        receding_falsify_iterations=2,
+    )
+    entry, summary, _ = run_section(small, tmp_path, cfg)
+    found = entry["receding"]["receding_scp_warc"]["adversarial"]
+    assert found["search"]["flights"] == 8 == found["random_same_flights"]["flights"]
+    rows = summary[summary["strategy"] == "receding_scp_warc"]
+    assert tuple(rows["wind_class"]) == tuple(cfg.wind_classes)
+    expected = found["search"]["min_clearance"]  # summary.csv holds 6 significant digits
+    np.testing.assert_allclose(rows["adversarial_min_clearance"], expected, rtol=1e-5)

@@ -274,16 +274,7 @@ def evaluate_batched(
     flights = batched_receding_flights(
         scenario, scp, nominal, wind, maps, settings, walls=tuple(walls), warc=warc
     )
-    m = _metrics(
-        flights.x,
-        flights.u_start,
-        flights.u_end,
-        flights.path[..., :3],
-        jnp.asarray(scenario.centers, dtype=jnp.float64),
-        jnp.asarray(scenario.radii, dtype=jnp.float64),
-        jnp.asarray(scenario.x_final, dtype=jnp.float64),
-        float(scenario.dt),
-    )
+    m = _flight_metrics(scenario, flights)
     every = {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
     status = np.asarray(flights.status)
     flagged = status != OK
@@ -304,3 +295,40 @@ def evaluate_batched(
     first = min(keep_paths, sizes[0])  # the first class's
     kept = np.asarray(flights.path[:first, :, :3]) if first else np.zeros((0, 0, 3))
     return metrics, kept, {STATUSES[i]: int(k) for i, k in enumerate(counts) if k}
+
+
+def _flight_metrics(scenario: Scenario, flights):
+    """The per-sample metrics of batched receding flights."""
+    return _metrics(
+        flights.x,
+        flights.u_start,
+        flights.u_end,
+        flights.path[..., :3],
+        jnp.asarray(scenario.centers, dtype=jnp.float64),
+        jnp.asarray(scenario.radii, dtype=jnp.float64),
+        jnp.asarray(scenario.x_final, dtype=jnp.float64),
+        float(scenario.dt),
+    )
+
+
+def clearance_score(
+    scenario: Scenario,
+    scp: ScpConfig,
+    nominal: Trajectory,
+    n_substeps: int,
+    walls: tuple[HalfSpace, ...] = (),
+    warc: bool = False,
+    settings: RecedingSettings = DEFAULT_SETTINGS,
+) -> Callable[[np.ndarray], np.ndarray]:
+    """The black-box score of `jaxscp.montecarlo.falsify` for a receding variant flown by the
+    batched solver: winds (n, N, P, 3) -> each flight's min path clearance (n,), m."""
+    maps = substep_maps(scenario, n_substeps)
+
+    def score(winds: np.ndarray) -> np.ndarray:
+        wind = np.repeat(np.asarray(winds, float), n_substeps // np.shape(winds)[2], axis=2)
+        flights = batched_receding_flights(
+            scenario, scp, nominal, wind, maps, settings, walls=tuple(walls), warc=warc
+        )
+        return np.asarray(_flight_metrics(scenario, flights).min_clearance_path)
+
+    return score

@@ -18,8 +18,10 @@ same batch, with cvxpy through an executor (`receding_backend = "cvxpy"`: a loca
 `workers` processes, or the `dask.distributed` scheduler that `scheduler` (or `jaxscp run
 --scheduler`) names, connected before the study does any work, `prepare`) or with the batched
 JAX solver (`"batched"`). Their rows carry the same solver columns (present whenever a tracking
-or receding strategy is); no adversarial search for them either. The executor changes how
-fast, never what: the table is the same whichever executor flew the samples.
+or receding strategy is). With the batched solver their adversarial column comes from the same
+cross-entropy search (`receding_falsify_population` x `receding_falsify_iterations` flights);
+through cvxpy they have none. The executor changes how fast, never what: the table is the same
+whichever executor flew the samples.
 """
 
 from __future__ import annotations
@@ -84,6 +86,8 @@ class MonteCarloConfig:
     receding_backend: Literal["cvxpy", "batched"] = "cvxpy"  # receding: executor or batched JAX
     receding_wall_normal: tuple[float, float, float] = (0.0, 1.0, 0.0)  # receding_scp_halfspace
     receding_wall_offset: float = 2.0  # m, its wall normal . p <= offset
+    receding_falsify_population: int = 16  # receding (batched backend): cross-entropy winds
+    receding_falsify_iterations: int = 4  # per iteration, and iterations (0: no search)
 
     def __post_init__(self) -> None:
         for name in (
@@ -104,6 +108,8 @@ class MonteCarloConfig:
             "workers",
             "falsify_population",
             "falsify_iterations",
+            "receding_falsify_population",
+            "receding_falsify_iterations",
         ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
@@ -502,8 +508,11 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                     cfg.adversarial_steps,
                     "ratio",
                 )
-    falsified = _falsify(ctx, cfg, plans, spec) if plans else {}
+    falsified = _falsify(ctx, cfg, _falsify_scores(ctx, cfg, plans), spec)
     timings["adversarial_s"] = time.perf_counter() - t0
+    for name, entry in receding_entry.get("receding", {}).items():
+        if name in falsified:
+            entry["adversarial"] = falsified[name]
     for row in rows:
         name = "funnel" if row["strategy"] == "funnel_check" else row["strategy"]
         if name in worst:
@@ -551,7 +560,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                     }
                     for name in plans
                 },
-                "adversarial": falsified
+                "adversarial": {n: falsified[n] for n in plans if n in falsified}
                 or "skipped: falsify_iterations = 0 (no gradient through the ADMM solver)",
             }
         }
@@ -636,31 +645,54 @@ def funnel_check_batch(
     return batch
 
 
-def _falsify(ctx, cfg: MonteCarloConfig, plans: dict, spec: WindSpec) -> dict[str, dict]:
-    """The tracking strategies' worst winds by a cross-entropy search (no gradient through the
-    batched solver), each against random sampling with the same number of flights."""
-    from jaxscp.montecarlo.falsify import clearance_score, cross_entropy_search, random_search
+def _falsify_scores(ctx, cfg: MonteCarloConfig, plans: dict) -> dict[str, tuple]:
+    """Per solver strategy with a search budget: its black-box clearance score and the
+    budget (population, iterations). The tracking plans, and the receding variants when the
+    batched solver flies them."""
+    from jaxscp.montecarlo.falsify import clearance_score
+
+    scenario = ctx.study.scenario
+    out = {}
+    if cfg.falsify_iterations and cfg.falsify_population:
+        budget = (cfg.falsify_population, cfg.falsify_iterations)
+        out |= {name: (clearance_score(scenario, plan), budget) for name, plan in plans.items()}
+    budget = (cfg.receding_falsify_population, cfg.receding_falsify_iterations)
+    if cfg.receding_backend == "batched" and all(budget):
+        wall = HalfSpace(normal=cfg.receding_wall_normal, offset=cfg.receding_wall_offset)
+        for name in cfg.receding_strategies:
+            score = receding.clearance_score(
+                scenario,
+                ctx.study.scp,
+                ctx.nominal,
+                cfg.n_substeps,
+                **receding.variant(name, wall),
+            )
+            out[name] = (score, budget)
+    return out
+
+
+def _falsify(ctx, cfg: MonteCarloConfig, scores: dict, spec: WindSpec) -> dict[str, dict]:
+    """The solver strategies' worst winds by a cross-entropy search (no gradient through the
+    batched solvers), each against random sampling with the same number of flights."""
+    from jaxscp.montecarlo.falsify import cross_entropy_search, random_search
 
     out = {}
-    if not (cfg.falsify_iterations and cfg.falsify_population):
-        return out
     scenario = ctx.study.scenario
-    for name, plan in plans.items():
-        score = clearance_score(scenario, plan)
+    for name, (score, (population, iterations)) in scores.items():
         found = cross_entropy_search(
             score,
             spec,
             named_key(cfg.seed, "falsify", name),
             pieces=scenario.n_intervals,
-            population=cfg.falsify_population,
-            iterations=cfg.falsify_iterations,
+            population=population,
+            iterations=iterations,
         )
         random_worst, _ = random_search(
             score,
             spec,
             named_key(cfg.seed, "falsify_random", name),
             found.flights,
-            cfg.falsify_population,
+            population,
         )
         log.info(
             "montecarlo: %s: cross-entropy search, worst min clearance %.4f m in %d flights "
@@ -698,8 +730,7 @@ def _receding_entry(cfg, name, executor, statuses, seconds, per_class) -> dict[s
         )
     log.info(
         "montecarlo: %s, %d closed-loop samples on %s, %.3g samples/s (start-up and "
-        "compilation included); node statuses %s; no adversarial search for it: adversarial "
-        "columns NaN",
+        "compilation included); node statuses %s",
         name,
         samples_run,
         where,
@@ -716,7 +747,8 @@ def _receding_entry(cfg, name, executor, statuses, seconds, per_class) -> dict[s
         "solver_flagged": {
             wc: int(np.sum(per_class[wc][name]["solver_flagged"])) for wc in cfg.wind_classes
         },
-        "adversarial": "skipped: no gradient through the re-solves",
+        "adversarial": "skipped: no gradient through the re-solves; the cross-entropy search "
+        "needs the batched backend and receding_falsify_population/iterations > 0",
     }
 
 
