@@ -165,3 +165,23 @@ def test_a_receding_replay_is_its_task_flown_again(small, tmp_path):  # noqa: F8
             assert r.metrics[name] == want[name], (strategy, name)
     plain, warc = (batch_row(samples, s, "bang_bang", 2) for s in variants[::2])
     assert plain["fuel"] != warc["fuel"]
+
+
+def test_a_batched_receding_replay_is_its_batch_flown_again(small, tmp_path):  # noqa: F811
+    """receding_backend = "batched": a sample of the second class flown again (the whole
+    batch of every class, as the run flew it) has its batch row's metrics, bit for bit."""
+    study, nominal = small
+    cfg = receding_config(
+        strategies=["lqr", "receding_scp_warc"],
+        receding_samples=2,
+        wind_classes=["bang_bang", "sinusoid"],
+        receding_backend="batched",
+        receding_falsify_iterations=0,
+    )
+    _, _, samples = run_receding_section(small, tmp_path, cfg)
+    ctx = section_context(study, nominal, tmp_path / "replay")
+    r = replay(ctx, cfg, "receding_scp_warc", "sinusoid", 1)
+    want = batch_row(samples, "receding_scp_warc", "sinusoid", 1)
+    for name in METRICS:
+        assert r.metrics[name] == want[name], name
+    assert r.path.shape == (study.scenario.n_intervals * cfg.n_substeps + 1, 3)

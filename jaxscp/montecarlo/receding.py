@@ -255,11 +255,13 @@ def evaluate_batched(
     walls: tuple[HalfSpace, ...] = (),
     warc: bool = False,
     settings: RecedingSettings = DEFAULT_SETTINGS,
+    paths_of: str | None = None,
 ) -> tuple[dict[str, dict[str, np.ndarray]], np.ndarray, dict[str, int]]:
     """`evaluate` with the batched JAX solver (`jaxscp.batched.receding`) in this process:
-    the same per-sample metrics, paths and node-status counts. A node the batched solver
-    flags is flown as `RecedingScp` flies it (an unconverged plan is flown, a failed re-solve
-    keeps the previous plan) and counted."""
+    the same per-sample metrics, paths (the first `keep_paths` of class `paths_of`, by default
+    the first class) and node-status counts. A node the batched solver flags is flown as
+    `RecedingScp` flies it (an unconverged plan is flown, a failed re-solve keeps the previous
+    plan) and counted. Every class's winds fly in one batch, in the order given."""
     maps = substep_maps(scenario, n_substeps)
     metrics: dict[str, dict[str, np.ndarray]] = {}
     counts = np.zeros(len(STATUSES), int)
@@ -292,8 +294,10 @@ def evaluate_batched(
         if on_sample is not None:
             on_sample(sizes[c])
     counts += np.bincount(status.ravel(), minlength=len(STATUSES))
-    first = min(keep_paths, sizes[0])  # the first class's
-    kept = np.asarray(flights.path[:first, :, :3]) if first else np.zeros((0, 0, 3))
+    c = list(winds).index(paths_of) if paths_of is not None else 0
+    start = bounds[c]
+    stop = start + min(keep_paths, sizes[c])
+    kept = np.asarray(flights.path[start:stop, :, :3]) if stop > start else np.zeros((0, 0, 3))
     return metrics, kept, {STATUSES[i]: int(k) for i, k in enumerate(counts) if k}
 
 

@@ -170,12 +170,28 @@ def _receding(ctx, cfg, strategy, wind_class, sample) -> Replay:
     scenario = ctx.study.scenario
     n = cfg.receding_samples
     _check(sample, n, strategy)
-    if cfg.receding_backend != "cvxpy":
-        raise ConfigError(
-            f"strategy: {strategy} was flown by the {cfg.receding_backend!r} backend; "
-            "replay re-flies receding samples through cvxpy only"
-        )
     wall = HalfSpace(normal=cfg.receding_wall_normal, offset=cfg.receding_wall_offset)
+    if cfg.receding_backend == "batched":  # the batch that flew it: every class's samples
+        every = {c: section_winds(cfg, scenario, c, n) for c in cfg.wind_classes}
+        metrics, paths, _ = receding.evaluate_batched(
+            scenario,
+            ctx.study.scp,
+            ctx.nominal,
+            every,
+            cfg.n_substeps,
+            sample + 1,
+            paths_of=wind_class,
+            **receding.variant(strategy, wall),
+        )
+        return Replay(
+            strategy=strategy,
+            wind_class=wind_class,
+            sample=sample,
+            metrics=_row(metrics[wind_class], sample),
+            wind=every[wind_class][sample],
+            eta0=np.zeros(6),
+            path=paths[sample],
+        )
     winds = section_winds(cfg, scenario, wind_class, n)
     start = sample // receding.TASK_SAMPLES * receding.TASK_SAMPLES
     task = receding.RecedingTask(
