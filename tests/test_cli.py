@@ -478,7 +478,9 @@ def temporaries(results: Path) -> list[str]:
         (signal.SIGINT, "start"),
         (signal.SIGTERM, "start"),
         (signal.SIGINT, "workers"),
-        (signal.SIGTERM, "workers"),
+        # ~40 s on 2 cores (SIGINT among the workers: ~7 s); that case and SIGTERM at the
+        # start are the fast default versions of this check
+        pytest.param(signal.SIGTERM, "workers", marks=pytest.mark.slow),
     ],
     ids=["sigint_start", "sigterm_start", "sigint_workers", "sigterm_workers"],
 )
