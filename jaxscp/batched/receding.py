@@ -272,7 +272,7 @@ def block_solve(Li: jax.Array, Wt: jax.Array, b: jax.Array) -> jax.Array:
         return y, y
 
     _, y = jax.lax.scan(fwd, jnp.zeros(NS, b.dtype), (Li, Wt, b), unroll=True)
-    Wt_next = jnp.concatenate([Wt[1:], jnp.zeros_like(Wt[:1])])
+    Wt_next = _next(Wt)
 
     def bwd(x_next, inputs):
         Li_i, Wt_n, y_i = inputs
@@ -433,10 +433,10 @@ def build_stages(
     P = P + 2.0 * w["w_terminal"] * term
     q = q - 2.0 * w["w_terminal"] * term * jnp.concatenate([plant.x_final, jnp.zeros(NU)])
     # Fixed entries enter the rows as constants.
-    s_next = jnp.concatenate([s_fix[1:], jnp.zeros_like(s_fix[:1])])
+    s_next = _next(s_fix)
     c = c + jnp.einsum("kmn,kn->km", G0, s_fix) + jnp.einsum("kmn,kn->km", G1, s_next)
     G0 = G0 * free[:, None, :]
-    G1 = G1 * jnp.concatenate([free[1:], jnp.zeros_like(free[:1])])[:, None, :]
+    G1 = G1 * _next(free)[:, None, :]
     return Stages(
         G0=G0,
         G1=G1,
@@ -515,7 +515,7 @@ def _assemble(plant: Plant, st: Stages, h: jax.Array) -> tuple[jax.Array, jax.Ar
 
 def _dirichlet(st: Stages, D: jax.Array, E: jax.Array) -> tuple[jax.Array, jax.Array]:
     f = st.free
-    f_next = jnp.concatenate([f[1:], jnp.zeros_like(f[:1])])
+    f_next = _next(f)
     D = D * f[:, :, None] * f[:, None, :] + jax.vmap(jnp.diag)(1.0 - f)
     E = E * f[:, :, None] * f_next[:, None, :]
     return D, E

@@ -47,6 +47,7 @@ from jaxscp.closed_loop import Flight, fly
 from jaxscp.config import Scenario, ScpConfig
 from jaxscp.executor import Executor
 from jaxscp.metrics import flight_metrics
+from jaxscp.montecarlo.tracking import expand_wind
 from jaxscp.scp import HalfSpace, ScpEngine
 from jaxscp.simulate import SubstepMaps, substep_maps
 from jaxscp.strategies.replanning import RecedingScp
@@ -264,15 +265,9 @@ def evaluate_batched(
     plan) and counted. Every class's winds fly in one batch, in the order given."""
     maps = substep_maps(scenario, n_substeps)
     metrics: dict[str, dict[str, np.ndarray]] = {}
-    counts = np.zeros(len(STATUSES), int)
     # Every class's winds in one batch, so that the chunks are full.
     sizes = [len(w) for w in winds.values()]
-    wind = np.concatenate(
-        [
-            np.repeat(np.asarray(w, np.float64), n_substeps // np.shape(w)[2], axis=2)
-            for w in winds.values()
-        ]
-    )
+    wind = jnp.concatenate([expand_wind(jnp.asarray(w, float), n_substeps) for w in winds.values()])
     flights = batched_receding_flights(
         scenario, scp, nominal, wind, maps, settings, walls=tuple(walls), warc=warc
     )
@@ -293,7 +288,7 @@ def evaluate_batched(
         metrics[wind_class] = {k: v[part] for k, v in every.items()}
         if on_sample is not None:
             on_sample(sizes[c])
-    counts += np.bincount(status.ravel(), minlength=len(STATUSES))
+    counts = np.bincount(status.ravel(), minlength=len(STATUSES))
     c = list(winds).index(paths_of) if paths_of is not None else 0
     start = bounds[c]
     stop = start + min(keep_paths, sizes[c])
@@ -329,7 +324,7 @@ def clearance_score(
     maps = substep_maps(scenario, n_substeps)
 
     def score(winds: np.ndarray) -> np.ndarray:
-        wind = np.repeat(np.asarray(winds, float), n_substeps // np.shape(winds)[2], axis=2)
+        wind = expand_wind(jnp.asarray(winds, float), n_substeps)
         flights = batched_receding_flights(
             scenario, scp, nominal, wind, maps, settings, walls=tuple(walls), warc=warc
         )
