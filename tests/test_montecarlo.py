@@ -192,20 +192,22 @@ def test_obstacles_are_compiled_in_but_not_stale(setup):
 
 
 def test_figure_flights_share_one_shape_and_keep_the_physics(setup):
-    """section._record: winds per interval flown at sub-step resolution give the same flights,
-    and the appended extra flight is that flight alone."""
+    """section._recorded: winds per interval flown at sub-step resolution give the same flights,
+    and a flight padded into the shared batch shape is that flight alone."""
     sc, plant, ref, pol = setup["scenario"], setup["plant"], setup["ref"], setup["lqr"]
     spec = WindSpec(w_max=1.0, axes=(1,), n_intervals=sc.n_intervals, n_substeps=S, dt=sc.dt)
     wind = sample_wind(jax.random.key(3), jnp.arange(4), "piecewise_interval", spec)
     eta = jnp.zeros((4, 6))
     direct, rec = rollout.fly_batch(plant, ref, pol, wind, eta, record=True)
+    m, states = section._recorded(plant, ref, pol, wind, eta, 5)
+    assert states.shape == (4, sc.n_intervals, S, 6)
+    np.testing.assert_allclose(states, rec["states"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m["min_clearance_path"], direct.min_clearance_path, atol=1e-12)
     extra = (np.full((sc.n_intervals, S, 3), [0.0, -1.0, 0.0]), 0.01 * np.ones(6))
-    m, states = section._record(plant, ref, pol, wind, eta, extra)
-    assert states.shape == (5, sc.n_intervals, S, 6)
-    np.testing.assert_allclose(states[:4], rec["states"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(m.min_clearance_path[:4], direct.min_clearance_path, atol=1e-12)
+    m, states = section._recorded(plant, ref, pol, extra[0][None], extra[1][None], 5)
     alone = _fly(plant, ref, pol, jnp.asarray(extra[0]), jnp.asarray(extra[1]))
-    assert float(m.min_clearance_path[4]) == pytest.approx(
+    assert states.shape == (1, sc.n_intervals, S, 6)
+    assert float(m["min_clearance_path"][0]) == pytest.approx(
         float(alone.min_clearance_path), abs=1e-12
     )
 

@@ -22,6 +22,11 @@ or receding strategy is). With the batched solver their adversarial column comes
 cross-entropy search (`receding_falsify_population` x `receding_falsify_iterations` flights);
 through cvxpy they have none. The executor changes how fast, never what: the table is the same
 whichever executor flew the samples.
+
+`run` wires these phases together, one function each (linear strategies, tracking, receding,
+funnel check, adversarial search), and writes their results. The flights the figures draw are
+recorded in the phase that flies them (`flights.npz` beside summary.csv, `montecarlo.figures`),
+and the figures are drawn from that file alone: `figures.draw(folder)` redraws them.
 """
 
 from __future__ import annotations
@@ -31,9 +36,10 @@ import logging
 import os
 import time
 import zlib
-from collections.abc import Callable
-from contextlib import AbstractContextManager, nullcontext
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
@@ -46,7 +52,7 @@ from jaxscp import registry
 from jaxscp.config import W_MAX_LIMIT, ConfigError, Scenario, axis_indices, check_wind_axes
 from jaxscp.executor import check_address, open_executor
 from jaxscp.lqr import tracking_gains
-from jaxscp.montecarlo import adversarial, compare, receding, rollout, stats, tracking
+from jaxscp.montecarlo import adversarial, compare, figures, receding, rollout, stats, tracking
 from jaxscp.obstacles import Sphere
 from jaxscp.registry import TRACKING_HORIZON, TRACKING_MARGIN
 from jaxscp.scp import HalfSpace
@@ -307,25 +313,131 @@ def _funnel(ctx, cfg: MonteCarloConfig) -> rollout.Funnel | None:
     return None
 
 
+@dataclass(kw_only=True)
+class _Evaluation:
+    """What the phases of `run` fill in: the per-sample results (wind class -> strategy ->
+    metrics), the summary rows and per-sample frames, the figures' flights as they are flown,
+    timings and the rollout count."""
+
+    per_class: dict[str, dict[str, dict[str, np.ndarray]]] = field(default_factory=dict)
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    frames: list[pd.DataFrame] = field(default_factory=list)
+    figure_flights: dict[str, figures.Flights] = field(default_factory=dict)
+    ratios: dict[str, np.ndarray] = field(default_factory=dict)
+    ratio_worst: np.ndarray | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+    rollouts: int = 0
+
+    @contextmanager
+    def timed(self, key: str) -> Iterator[None]:
+        """Add the time the block takes to timings[key]."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
+
+
 def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
-    """Write summary.csv (and samples.csv when asked) and figures; return manifest entries."""
+    """Write summary.csv, comparisons.csv, flights.npz (the figures' flights, recorded as they
+    are flown), samples.csv when asked, and the figures drawn from flights.npz; return manifest
+    entries."""
     scenario = ctx.study.scenario
     funnel = _funnel(ctx, cfg)
     plant = rollout.make_plant(scenario, cfg.n_substeps, cfg.axes)
     flights = linear_flights(ctx, cfg, funnel, cfg.linear_strategies)
-    spec = cfg.wind_spec(scenario)
-    timings: dict[str, float] = {}
-    rollouts = 0
-    rows, sample_frames, per_class = [], [], {}
+    spec, check_spec = cfg.wind_spec(scenario), _check_spec(cfg, scenario, funnel)
+    ev = _Evaluation()
     n_track = cfg.tracking_samples if cfg.tracking_strategies else 0
     n_rec = cfg.receding_samples if cfg.receding_strategies else 0
-    n_capture = max(n_track, n_rec)  # the first winds of each class, for the solver strategies
-    receding_winds: dict[str, np.ndarray] = {}
-    plans = {}
-    if n_track:
-        t0 = time.perf_counter()
-        plans = tracking.make_plans(
-            scenario,
+    plans = _tracking_plans(ctx, cfg, ev) if n_track else {}
+    ev.timings["sampled_s"] = ev.timings["tracking_s"] = 0.0
+    receding_winds = {}
+    for wind_class in cfg.wind_classes:
+        firsts = _sampled(ctx, cfg, plant, flights, wind_class, max(n_track, n_rec), ev)
+        if n_track:
+            _tracking(ctx, cfg, plans, wind_class, firsts[:n_track], ev)
+        if n_rec:
+            receding_winds[wind_class] = firsts[:n_rec]
+    receding_entries = _receding(ctx, cfg, receding_winds, ev) if n_rec else {}
+    solver_strategies = (*plans, *cfg.receding_strategies)
+    _summary_rows(cfg, scenario, funnel, solver_strategies, ev)
+    if plans:
+        _log_tracking(plans, n_track * len(plans) * len(cfg.wind_classes), ev)
+    if funnel is not None and "funnel" in flights:
+        _funnel_check(ctx, cfg, plant, flights["funnel"], funnel, check_spec, ev)
+    with ev.timed("adversarial_s"):
+        worst = _adversarial(cfg, plant, flights, spec, check_spec)
+        falsified = _falsify(ctx, cfg, _falsify_scores(ctx, cfg, plans), spec)
+    _record_worst(cfg, plant, flights, worst, ev)
+    _adversarial_columns(ev.rows, worst, falsified)
+    for name, entry in receding_entries.items():
+        if name in falsified:
+            entry["adversarial"] = falsified[name]
+    table = _write_tables(ctx, bool(solver_strategies), ev)
+    with ev.timed("figures_s"):
+        _write_figures(ctx, cfg, ev)
+    ctx.shared["montecarlo_summary"] = table
+    return _manifest(cfg, plans, n_track, receding_entries, falsified, worst, ev)
+
+
+def _check_spec(cfg: MonteCarloConfig, scenario: Scenario, funnel: rollout.Funnel | None):
+    """The wind of the funnel check and of the ratio search: the study's, at most at the
+    funnel's certified bound."""
+    if funnel is not None and funnel.w_max < cfg.w_max:
+        log.info("montecarlo: funnel check at the certified bound w_max = %.4g", funnel.w_max)
+        return funnel_check_spec(cfg, scenario, funnel)
+    return cfg.wind_spec(scenario)
+
+
+def _figure_count(cfg: MonteCarloConfig) -> int:
+    """Flights drawn per strategy."""
+    return min(cfg.figure_samples, cfg.samples)
+
+
+def _sampled(ctx, cfg, plant, flights, wind_class: str, n_capture: int, ev) -> np.ndarray:
+    """The linear-feedback strategies through a wind class's samples (`rollout.evaluate`),
+    into ev.per_class; the first class's first figure flights recorded. Returns the class's
+    first `n_capture` winds, for the solver strategies."""
+    captured: list[np.ndarray] = []  # the first n_capture winds of this class's batch
+    draw = sample_batch(cfg, ctx.study.scenario, wind_class)
+
+    def batch(idx):
+        wind, eta0 = draw(idx)
+        take = int(np.sum(np.asarray(idx) < n_capture))
+        if take:
+            captured.append(np.asarray(wind[:take], dtype=np.float64))
+        return wind, eta0
+
+    result: dict[str, dict[str, np.ndarray]] = {}
+    with ev.timed("sampled_s"):
+        if flights:
+            result = rollout.evaluate(
+                plant, flights, batch, cfg.samples, cfg.chunk_size, ctx.options.progress, wind_class
+            )
+            ev.rollouts += cfg.samples * len(flights)
+        elif n_capture:
+            batch(np.arange(n_capture))
+    ev.per_class[wind_class] = result
+    n = _figure_count(cfg)
+    if n and flights and wind_class == cfg.wind_classes[0]:
+        with ev.timed("figure_flights_s"):
+            wind, eta0 = draw(np.arange(n))
+            for name, (ref, policy, _) in flights.items():
+                _, states = _recorded(plant, ref, policy, wind, eta0, n + 1)
+                ev.figure_flights[name] = figures.Flights(
+                    paths=_paths(ref, states),
+                    collided=result[name]["collided"][:n].copy(),
+                    nominal=np.asarray(ref.x_nom),
+                )
+    return np.concatenate(captured) if captured else np.zeros((0,))
+
+
+def _tracking_plans(ctx, cfg: MonteCarloConfig, ev) -> dict[str, Any]:
+    """The batched solver's plans of the tracking strategies."""
+    with ev.timed("tracking_setup_s"):
+        return tracking.make_plans(
+            ctx.study.scenario,
             ctx.study.scp,
             ctx.nominal,
             cfg.tracking_strategies,
@@ -333,91 +445,79 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
             cfg.tracking_margin,
             cfg.n_substeps,
         )
-        timings["tracking_setup_s"] = time.perf_counter() - t0
-    tracking_paths: dict[str, np.ndarray] = {}
-    timings["sampled_s"] = timings["tracking_s"] = 0.0
 
-    for wind_class in cfg.wind_classes:
-        captured: list[np.ndarray] = []  # the first n_capture winds of this class's batch
-        draw = sample_batch(cfg, scenario, wind_class)
 
-        def batch(idx, draw=draw, captured=captured):
-            wind, eta0 = draw(idx)
-            take = int(np.sum(np.asarray(idx) < n_capture))
-            if take:
-                captured.append(np.asarray(wind[:take], dtype=np.float64))
-            return wind, eta0
+def _tracking(ctx, cfg, plans, wind_class: str, winds: np.ndarray, ev) -> None:
+    """The tracking strategies through a wind class's first winds (`tracking.evaluate`), into
+    ev.per_class; the first class's first flights kept for the figures."""
+    n_track = len(winds)
 
-        result: dict[str, dict[str, np.ndarray]] = {}
-        t0 = time.perf_counter()
-        if flights:
-            result = rollout.evaluate(
-                plant, flights, batch, cfg.samples, cfg.chunk_size, ctx.options.progress, wind_class
-            )
-            rollouts += cfg.samples * len(flights)
-        elif n_capture:
-            batch(np.arange(n_capture))
-        timings["sampled_s"] += time.perf_counter() - t0
-        if n_track:
-            t0 = time.perf_counter()
-            winds = np.concatenate(captured)[:n_track]
+    def wind_of(idx):
+        return jnp.asarray(winds[np.minimum(idx, n_track - 1)])
 
-            def wind_of(idx, winds=winds):
-                return jnp.asarray(winds[np.minimum(idx, len(winds) - 1)])
-
-            keep = min(cfg.figure_samples, n_track) if wind_class == cfg.wind_classes[0] else 0
-            track, paths = tracking.evaluate(
-                scenario,
-                plans,
-                wind_of,
+    keep = min(cfg.figure_samples, n_track) if wind_class == cfg.wind_classes[0] else 0
+    with ev.timed("tracking_s"):
+        track, paths = tracking.evaluate(
+            ctx.study.scenario,
+            plans,
+            wind_of,
+            n_track,
+            cfg.chunk_size,
+            keep,
+            ctx.options.progress,
+            f"tracking {wind_class}",
+        )
+    ev.per_class[wind_class].update(track)
+    if keep:
+        _keep_solver_paths(ctx, paths, track, ev)
+    for name, m in track.items():
+        flagged = int(np.sum(m["solver_flagged"]))
+        if flagged:
+            log.warning(
+                "montecarlo: %s, %s: %d of %d samples with a flagged (infeasible or "
+                "unconverged) node, flown with the failure policy there and kept in "
+                "the statistics",
+                name,
+                wind_class,
+                flagged,
                 n_track,
-                cfg.chunk_size,
-                keep,
-                ctx.options.progress,
-                f"tracking {wind_class}",
             )
-            timings["tracking_s"] += time.perf_counter() - t0
-            result.update(track)
+
+
+def _keep_solver_paths(ctx, paths: dict[str, np.ndarray], metrics: dict, ev) -> None:
+    """The figure flights of solver strategies (paths the evaluation kept, about the nominal)."""
+    for name, p in paths.items():
+        ev.figure_flights[name] = figures.Flights(
+            paths=p,
+            collided=metrics[name]["collided"][: len(p)].copy(),
+            nominal=np.asarray(ctx.nominal.x),
+        )
+
+
+def _receding(ctx, cfg, winds: dict[str, np.ndarray], ev) -> dict[str, dict[str, Any]]:
+    """The receding strategies through every class's first winds (an executor or the batched
+    solver), into ev.per_class; returns their manifest entries."""
+    keep = min(cfg.figure_samples, cfg.receding_samples)
+    entries = {}
+    with ev.timed("receding_s"), _executor(ctx, cfg) as executor:
+        for name in cfg.receding_strategies:
+            t1 = time.perf_counter()
+            metrics, paths, statuses = _fly_receding(ctx, cfg, executor, winds, keep, name)
+            seconds = time.perf_counter() - t1
+            for wind_class, m in metrics.items():
+                ev.per_class[wind_class][name] = m
             if keep:
-                tracking_paths = paths
-            for name, m in track.items():
-                flagged = int(np.sum(m["solver_flagged"]))
-                if flagged:
-                    log.warning(
-                        "montecarlo: %s, %s: %d of %d samples with a flagged (infeasible or "
-                        "unconverged) node, flown with the failure policy there and kept in "
-                        "the statistics",
-                        name,
-                        wind_class,
-                        flagged,
-                        n_track,
-                    )
-        if n_rec:
-            receding_winds[wind_class] = np.concatenate(captured)[:n_rec]
-        per_class[wind_class] = result
-    receding_entry: dict[str, Any] = {}
-    if n_rec:
-        t0 = time.perf_counter()
-        keep = min(cfg.figure_samples, n_rec)
-        with _executor(ctx, cfg) as executor:
-            entries = {}
-            for name in cfg.receding_strategies:
-                t1 = time.perf_counter()
-                metrics, paths, statuses = _fly_receding(
-                    ctx, cfg, executor, receding_winds, keep, name
-                )
-                seconds = time.perf_counter() - t1
-                for wind_class, m in metrics.items():
-                    per_class[wind_class][name] = m
-                if keep:
-                    tracking_paths[name] = paths
-                entries[name] = _receding_entry(cfg, name, executor, statuses, seconds, per_class)
-        timings["receding_s"] = time.perf_counter() - t0
-        receding_entry = {"receding": entries}
-    solver_strategies = (*plans, *cfg.receding_strategies)
+                first = metrics[cfg.wind_classes[0]]
+                _keep_solver_paths(ctx, {name: paths}, {name: first}, ev)
+            entries[name] = _receding_entry(cfg, name, executor, statuses, seconds, ev.per_class)
+    return entries
+
+
+def _summary_rows(cfg, scenario: Scenario, funnel, solver_strategies: tuple, ev) -> None:
+    """Per wind class and strategy (the configured order) a summary row and its samples."""
     for wind_class in cfg.wind_classes:
-        result = {name: per_class[wind_class][name] for name in cfg.strategies}
-        per_class[wind_class] = result
+        result = {name: ev.per_class[wind_class][name] for name in cfg.strategies}
+        ev.per_class[wind_class] = result
         for name, m in result.items():
             row = stats.summary_row(
                 name, wind_class, scenario.wind_channel, cfg.w_max, m, name == "funnel"
@@ -428,25 +528,26 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                 )
             if solver_strategies:
                 row.update(tracking.flag_columns(m if name in solver_strategies else None))
-            rows.append(row)
-            sample_frames.append(_samples_frame(name, wind_class, m))
-    if plans:
-        samples_run = n_track * len(plans) * len(cfg.wind_classes)
-        log.info(
-            "montecarlo: tracking strategies (%s), %d closed-loop samples, %.3g samples/s "
-            "(compilation included)",
-            ", ".join(plans),
-            samples_run,
-            samples_run / max(timings["tracking_s"], 1e-9),
-        )
+            ev.rows.append(row)
+            ev.frames.append(_samples_frame(name, wind_class, m))
 
-    check_spec = spec
-    if funnel is not None and funnel.w_max < cfg.w_max:
-        check_spec = funnel_check_spec(cfg, scenario, funnel)
-        log.info("montecarlo: funnel check at the certified bound w_max = %.4g", funnel.w_max)
-    if funnel is not None and "funnel" in flights:
-        t0 = time.perf_counter()
-        ref, policy, _ = flights["funnel"]
+
+def _log_tracking(plans: dict, samples_run: int, ev) -> None:
+    log.info(
+        "montecarlo: tracking strategies (%s), %d closed-loop samples, %.3g samples/s "
+        "(compilation included)",
+        ", ".join(plans),
+        samples_run,
+        samples_run / max(ev.timings["tracking_s"], 1e-9),
+    )
+
+
+def _funnel_check(ctx, cfg, plant, flight, funnel, check_spec: WindSpec, ev) -> None:
+    """The funnel's gains from starts in E_0 through every class (rows `funnel_check`), and the
+    containment-ratio figure's flights (starts on the boundary of E_0) recorded."""
+    scenario = ctx.study.scenario
+    ref, policy, _ = flight
+    with ev.timed("funnel_check_s"):
         for wind_class in cfg.wind_classes:
             m = rollout.evaluate(
                 plant,
@@ -457,7 +558,7 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                 ctx.options.progress,
                 f"funnel check {wind_class}",
             )["funnel_check"]
-            rollouts += cfg.funnel_samples
+            ev.rollouts += cfg.funnel_samples
             row = stats.summary_row(
                 "funnel_check", wind_class, scenario.wind_channel, check_spec.w_max, m, True
             )
@@ -475,44 +576,70 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                     scenario.wind_channel,
                     row["escapes"],
                 )
-            rows.append(row)
-            sample_frames.append(_samples_frame("funnel_check", wind_class, m))
-            per_class.setdefault(wind_class, {})["funnel_check"] = m
-        timings["funnel_check_s"] = time.perf_counter() - t0
+            ev.rows.append(row)
+            ev.frames.append(_samples_frame("funnel_check", wind_class, m))
+            ev.per_class.setdefault(wind_class, {})["funnel_check"] = m
+    with ev.timed("figure_flights_s"):
+        n = max(_figure_count(cfg), 1)
+        eta = rollout.boundary_deviations(
+            named_key(cfg.seed, "figure"),
+            jnp.arange(n),
+            jnp.linalg.inv(ref.q_inv[0]),
+            ref.c[0],
+            1.0,
+        )
+        spec = cfg.wind_spec(scenario)
+        for wc in cfg.wind_classes[:3]:
+            wind = sample_wind(class_key(cfg, wc), jnp.arange(n), wc, spec, ref.x_nom.dtype)
+            _, states = _recorded(plant, ref, policy, wind, eta, n + 1)
+            ev.ratios[wc] = _node_ratios(ref, eta, states)
 
-    t0 = time.perf_counter()
-    worst = {}
-    if cfg.adversarial_starts and cfg.adversarial_steps:
-        for name, (ref, policy, with_ratio) in flights.items():
-            k = named_key(cfg.seed, "adversarial", name)
-            worst[name] = {
-                "penetration": adversarial.search(
-                    plant,
-                    ref,
-                    policy,
-                    spec,
-                    k,
-                    cfg.adversarial_starts,
-                    cfg.adversarial_steps,
-                    "penetration",
-                )
-            }
-            if with_ratio:
-                worst[name]["ratio"] = adversarial.search(
-                    plant,
-                    ref,
-                    policy,
-                    check_spec,
-                    jax.random.fold_in(k, 1),
-                    cfg.adversarial_starts,
-                    cfg.adversarial_steps,
-                    "ratio",
-                )
-    falsified = _falsify(ctx, cfg, _falsify_scores(ctx, cfg, plans), spec)
-    timings["adversarial_s"] = time.perf_counter() - t0
-    for name, entry in receding_entry.get("receding", {}).items():
-        if name in falsified:
-            entry["adversarial"] = falsified[name]
+
+def _adversarial(cfg, plant, flights, spec: WindSpec, check_spec: WindSpec) -> dict[str, dict]:
+    """The linear strategies' worst flights by projected gradient ascent: the deepest
+    penetration, and with a funnel the largest containment ratio (wind at the certified
+    bound)."""
+    worst: dict[str, dict[str, adversarial.WorstCase]] = {}
+    if not (cfg.adversarial_starts and cfg.adversarial_steps):
+        return worst
+    for name, (ref, policy, with_ratio) in flights.items():
+        k = named_key(cfg.seed, "adversarial", name)
+        search = partial(
+            adversarial.search,
+            plant,
+            ref,
+            policy,
+            n_starts=cfg.adversarial_starts,
+            n_steps=cfg.adversarial_steps,
+        )
+        worst[name] = {"penetration": search(spec=spec, key=k, objective="penetration")}
+        if with_ratio:
+            worst[name]["ratio"] = search(
+                spec=check_spec, key=jax.random.fold_in(k, 1), objective="ratio"
+            )
+    return worst
+
+
+def _record_worst(cfg, plant, flights, worst: dict[str, dict], ev) -> None:
+    """The adversarial worst flights recorded for the figures that draw them."""
+    rows = max(_figure_count(cfg), 1) + 1  # the figure flights' compiled shape
+    with ev.timed("figure_flights_s"):
+        for name, found in worst.items():
+            ref, policy, _ = flights[name]
+            for objective, w in found.items():
+                wind, eta0 = w.wind[None], w.eta0[None]
+                if objective == "penetration" and name in ev.figure_flights:
+                    _, states = _recorded(plant, ref, policy, wind, eta0, rows)
+                    ev.figure_flights[name] = dataclasses.replace(
+                        ev.figure_flights[name], worst=_paths(ref, states)[0]
+                    )
+                if objective == "ratio" and ev.ratios:
+                    _, states = _recorded(plant, ref, policy, wind, eta0, rows)
+                    ev.ratio_worst = _node_ratios(ref, eta0, states)[0]
+
+
+def _adversarial_columns(rows: list[dict], worst: dict, falsified: dict) -> None:
+    """The adversarial columns of the summary rows (funnel_check rows: the funnel's)."""
     for row in rows:
         name = "funnel" if row["strategy"] == "funnel_check" else row["strategy"]
         if name in worst:
@@ -522,26 +649,47 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
         if name in falsified:
             row["adversarial_min_clearance"] = falsified[name]["search"]["min_clearance"]
 
-    table = stats.summary_table(rows)
-    if solver_strategies:
+
+def _write_tables(ctx, solver_columns: bool, ev) -> pd.DataFrame:
+    """summary.csv, comparisons.csv and, when asked, samples.csv; returns the summary."""
+    table = stats.summary_table(ev.rows)
+    if solver_columns:
         for c in tracking.FLAG_COLUMNS:
-            table[c] = pd.array([row.get(c) for row in rows], dtype="Int64")
+            table[c] = pd.array([row.get(c) for row in ev.rows], dtype="Int64")
     table.to_csv(ctx.out_dir / "summary.csv", index=False, float_format="%.6g")
-    comparisons = compare.compare(per_class)
+    comparisons = compare.compare(ev.per_class)
     comparisons.to_csv(ctx.out_dir / "comparisons.csv", index=False, float_format="%.6g")
     if ctx.options.samples_csv:
-        pd.concat(sample_frames).to_csv(
-            ctx.out_dir / "samples.csv", index=False, float_format="%.17g"
-        )
-    t0 = time.perf_counter()
-    figures = ctx.out_dir / "figures"
-    figures.mkdir(exist_ok=True)
-    _figures(ctx, cfg, plant, flights, spec, per_class, worst, figures, tracking_paths)
-    timings["figures_s"] = time.perf_counter() - t0
-    ctx.shared["montecarlo_summary"] = table
+        pd.concat(ev.frames).to_csv(ctx.out_dir / "samples.csv", index=False, float_format="%.17g")
+    return table
+
+
+def _write_figures(ctx, cfg, ev) -> None:
+    """flights.npz (the recorded figure flights, and the per-sample min path clearance's
+    histograms) and the figures drawn from it alone."""
+    recorded = figures.Recorded(
+        wind_class=cfg.wind_classes[0],
+        w_max=cfg.w_max,
+        flights={
+            name: ev.figure_flights[name] for name in cfg.strategies if name in ev.figure_flights
+        },
+        histograms={
+            wc: {name: figures.histogram(m["min_clearance_path"]) for name, m in result.items()}
+            for wc, result in ev.per_class.items()
+        },
+        ratios=ev.ratios,
+        ratio_worst=ev.ratio_worst,
+    )
+    figures.save(recorded, ctx.out_dir / figures.FILE)
+    figures.draw(ctx.out_dir, ctx.study.scenario)
+
+
+def _manifest(cfg, plans, n_track, receding_entries, falsified, worst, ev) -> dict[str, Any]:
+    """The section's manifest entries (logged rate)."""
+    timings = ev.timings
     linear_s = timings["sampled_s"] + timings.get("funnel_check_s", 0.0)
-    rate = rollouts / linear_s if rollouts else 0.0
-    log.info("montecarlo: %d rollouts, %.3g rollouts/s (compilation included)", rollouts, rate)
+    rate = ev.rollouts / linear_s if ev.rollouts else 0.0
+    log.info("montecarlo: %d rollouts, %.3g rollouts/s (compilation included)", ev.rollouts, rate)
     tracking_entry = {}
     if plans:
         samples_run = n_track * len(plans) * len(cfg.wind_classes)
@@ -556,7 +704,8 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
                 "samples_per_s": samples_run / max(timings["tracking_s"], 1e-9),
                 "solver_flagged": {
                     name: {
-                        wc: int(np.sum(per_class[wc][name]["solver_flagged"])) for wc in per_class
+                        wc: int(np.sum(ev.per_class[wc][name]["solver_flagged"]))
+                        for wc in ev.per_class
                     }
                     for name in plans
                 },
@@ -565,11 +714,11 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
             }
         }
     return {
-        "rollouts": rollouts,
+        "rollouts": ev.rollouts,
         "rollouts_per_s": rate,
         **timings,
         **tracking_entry,
-        **receding_entry,
+        **({"receding": receding_entries} if receding_entries else {}),
         "devices": [str(d) for d in jax.devices()],
         "adversarial": {
             name: {
@@ -775,113 +924,18 @@ def _samples_frame(strategy: str, wind_class: str, m: dict[str, np.ndarray]) -> 
     return frame
 
 
-def _figures(
-    ctx, cfg, plant, flights, spec, per_class, worst, folder: Path, tracking_paths=None
-) -> None:
-    """flights_<strategy>.png, min_clearance.png and, with a funnel, containment_ratio.png.
-    `tracking_paths`: positions (n, N S + 1, 3) of the first flights of each tracking strategy
-    through the first wind class."""
-    from jaxscp import plotting
-
-    plt = plotting.plt
-    scenario = ctx.study.scenario
-    n = min(cfg.figure_samples, cfg.samples)
-    wind_class = cfg.wind_classes[0]
-    if n:
-        idx = jnp.arange(n)
-        wind_key = class_key(cfg, wind_class)
-        dtype = cfg.array_dtype
-        wind = sample_wind(wind_key, idx, wind_class, spec, dtype)
-        for name, paths in (tracking_paths or {}).items():
-            hits = per_class[wind_class][name]["collided"][: len(paths)]
-            nom = np.asarray(ctx.nominal.x)
-            _flights_figure(plt, plotting, scenario, cfg, name, paths, hits, nom, None, folder)
-        for name, (ref, policy, _) in flights.items():
-            w = worst.get(name, {}).get("penetration")
-            extra = (w.wind, w.eta0) if w is not None else None
-            m, states = _record(plant, ref, policy, wind, jnp.zeros((n, 6), dtype), extra)
-            paths = _paths(ref, states)
-            nom = np.asarray(ref.x_nom)
-            hits = np.asarray(m.collided)[:n]
-            pw = paths[n] if w is not None else None
-            _flights_figure(plt, plotting, scenario, cfg, name, paths[:n], hits, nom, pw, folder)
-
-    cols = min(4, len(cfg.wind_classes))
-    rows = -(-len(cfg.wind_classes) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
-    for ax in axes.flat[len(cfg.wind_classes) :]:
-        ax.set_visible(False)
-    for ax, wc in zip(axes.flat, cfg.wind_classes):
-        for name, m in per_class[wc].items():
-            ax.hist(m["min_clearance_path"], bins=50, histtype="step", label=name, density=True)
-        ax.axvline(0.0, color="k", lw=0.8)
-        ax.set_title(wc, fontsize=9)
-        ax.set_xlabel("min path clearance [m]")
-    axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(folder / "min_clearance.png", dpi=120)
-    plt.close(fig)
-
-    if "funnel" in flights:
-        ref, policy, _ = flights["funnel"]
-        n = max(n, 1)
-        q0 = ref.q_inv[0]
-        eta = rollout.boundary_deviations(
-            named_key(cfg.seed, "figure"), jnp.arange(n), jnp.linalg.inv(q0), ref.c[0], 1.0
-        )
-        fig, ax = plt.subplots(figsize=(8, 4))
-        w = worst.get("funnel", {}).get("ratio")
-        extra = (w.wind, w.eta0) if w is not None else None
-        for wc in cfg.wind_classes[:3]:
-            wind = sample_wind(class_key(cfg, wc), jnp.arange(n), wc, spec, ref.x_nom.dtype)
-            _, states = _record(plant, ref, policy, wind, eta, extra)
-            eta_all = jnp.concatenate([eta, jnp.asarray(w.eta0)[None]]) if w is not None else eta
-            r = _node_ratios(ref, eta_all, states[: len(eta_all)])
-            ax.plot(np.arange(r.shape[1]), r[:n].T, lw=0.5, alpha=0.5)
-        if w is not None:
-            ax.plot(np.arange(r.shape[1]), r[n], "k", lw=1.8, label="adversarial worst")
-            ax.legend(fontsize=8)
-        ax.axhline(1.0, color="tab:red", lw=1.2)
-        ax.set_xlabel("node k")
-        ax.set_ylabel(r"$c_k\,\eta_k^T Q_k^{-1} \eta_k$")
-        ax.set_title("Funnel containment ratio per node (starts on the boundary of E_0)")
-        fig.tight_layout()
-        fig.savefig(folder / "containment_ratio.png", dpi=120)
-        plt.close(fig)
-
-
-def _flights_figure(plt, plotting, scenario, cfg, name, paths, hits, nom, worst, folder) -> None:
-    """flights_<name>.png: the flights over the obstacles, red where collided."""
-    fig, ax = plt.subplots(figsize=(9, 4.5))
-    plotting.draw_obstacles(ax, scenario, "xy")
-    for p, hit in zip(paths, hits):
-        ax.plot(p[:, 0], p[:, 1], lw=0.7, color="tab:red" if hit else "tab:blue", alpha=0.6)
-    ax.plot(nom[:, 0], nom[:, 1], "k--", lw=1.0, label="nominal nodes")
-    if worst is not None:
-        ax.plot(worst[:, 0], worst[:, 1], color="k", lw=1.6, label="adversarial worst")
-    ax.set_xlim(*plotting.scene_limits(scenario, 0))
-    ax.legend(loc="upper left", fontsize=8)
-    ax.set_title(
-        f"{name}: {len(paths)} flights, wind {cfg.wind_classes[0]}, |w| <= {cfg.w_max} "
-        f"({scenario.wind_channel}), red = collided"
-    )
-    fig.tight_layout()
-    fig.savefig(folder / f"flights_{name}.png", dpi=120)
-    plt.close(fig)
-
-
-def _record(plant, ref, policy, wind, eta0, extra=None):
-    """Metrics and recorded sub-step states of figure flights: winds (n, N, P, 3) from eta0
-    (n, 6), plus one more flight `extra` = (wind (N, S, 3), eta0 (6,)) (the adversarial worst;
-    without one, the first flight again). Winds go to sub-step resolution (exact: a wind held
-    over an interval is held over its sub-steps), so every figure shares one compiled shape."""
-    S = plant.n_substeps
-    wind = jnp.repeat(wind, S // wind.shape[2], axis=2)
-    w1, e1 = (wind[0], eta0[0]) if extra is None else (jnp.asarray(extra[0]), extra[1])
-    wind = jnp.concatenate([wind, jnp.asarray(w1, wind.dtype)[None]])
-    eta0 = jnp.concatenate([eta0, jnp.asarray(e1, eta0.dtype)[None]])
-    m, rec = rollout.fly_batch(plant, ref, policy, wind, eta0, True, record=True)
-    return m, rec["states"]
+def _recorded(plant, ref, policy, wind, eta0, rows: int):
+    """Metrics (numpy) and recorded sub-step states (n, N, S, 6) of a few flights, winds
+    (n, N, P, 3) from eta0 (n, 6), flown as one batch of `rows` >= n (the last flight repeated)
+    with winds at sub-step resolution (exact: a wind held over an interval is held over its
+    sub-steps), so every recorded figure flight shares one compiled shape."""
+    wind = jnp.asarray(wind)
+    wind = jnp.repeat(wind, plant.n_substeps // wind.shape[2], axis=2)
+    n = len(wind)
+    pad = jnp.asarray(np.minimum(np.arange(rows), n - 1))
+    eta0 = jnp.asarray(eta0, wind.dtype)
+    m, rec = rollout.fly_batch(plant, ref, policy, wind[pad], eta0[pad], True, record=True)
+    return {k: v[:n] for k, v in m.to_numpy().items()}, np.asarray(rec["states"])[:n]
 
 
 def _paths(ref, states) -> np.ndarray:
