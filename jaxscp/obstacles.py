@@ -60,12 +60,16 @@ class Sphere:
         """Signed distance (m) of points p (..., 3) to the surface, (...)."""
         return xp.linalg.norm(p - xp.asarray(self.center), axis=-1) - self.radius
 
+    def no_normal(self, p: Any, xp: ModuleType = np) -> Any:
+        """Whether points p (..., 3) sit on the centre, where the normal is the tie-break's."""
+        return xp.linalg.norm(p - xp.asarray(self.center), axis=-1) < DEGENERATE * self.radius
+
     def normal(self, p: Any, tie_break: Any = (0.0, 1.0, 0.0), xp: ModuleType = np) -> Any:
         """Outward unit normal (..., 3) at points p (..., 3): from the centre to p; the unit
         vector `tie_break` (3,) at the centre."""
         diff = p - xp.asarray(self.center)
         dist = xp.linalg.norm(diff, axis=-1)
-        degenerate = dist < DEGENERATE * self.radius
+        degenerate = self.no_normal(p, xp)
         return xp.where(
             degenerate[..., None],
             xp.asarray(tie_break, dtype=diff.dtype),
@@ -171,6 +175,11 @@ class Cylinder:
         outside = xp.where(positive, xp.sqrt(xp.where(positive, n2, 1.0)), 0.0)
         return xp.minimum(xp.maximum(dr, dz), 0.0) + outside
 
+    def no_normal(self, p: Any, xp: ModuleType = np) -> Any:
+        """Whether points p (..., 3) sit on the axis, where the radial direction is the
+        tie-break's."""
+        return self._parts(p, xp)[2] < DEGENERATE * self.radius
+
     def normal(self, p: Any, tie_break: Any = (0.0, 1.0, 0.0), xp: ModuleType = np) -> Any:
         """Outward unit normal (..., 3) at points p (..., 3), the gradient of the signed
         distance: radial beside the side, vertical over a cap, between the two beyond the rim;
@@ -179,7 +188,7 @@ class Cylinder:
         dx, dy, rho, dr, dz, up = self._parts(p, xp)
         t = np.asarray(tie_break, dtype=float)[:2]
         t = t / np.linalg.norm(t) if np.linalg.norm(t) > 0 else np.array([1.0, 0.0])
-        degenerate = rho < DEGENERATE * self.radius
+        degenerate = self.no_normal(p, xp)
         safe = xp.where(degenerate, 1.0, rho)
         ex = xp.where(degenerate, t[0], dx / safe)
         ey = xp.where(degenerate, t[1], dy / safe)
@@ -228,6 +237,29 @@ class Cylinder:
 
 Obstacle = Sphere | Cylinder
 SHAPES: dict[str, type] = {"sphere": Sphere, "cylinder": Cylinder}  # `shape` key -> class
+
+
+def tie_break_normal(direction: tuple[float, float, float], tangent: np.ndarray) -> np.ndarray:
+    """Unit push-out direction used where a reference point sits exactly on a sphere's centre:
+    `direction` with its component along the path tangent removed."""
+    d = np.asarray(direction, dtype=float)
+    t = np.asarray(tangent, dtype=float)
+    if np.linalg.norm(t) > 0:
+        t = t / np.linalg.norm(t)
+        d = d - (d @ t) * t
+    if np.linalg.norm(d) < 1e-12:
+        d = np.cross(t, [0.0, 0.0, 1.0]) if abs(t[2]) < 0.9 else np.cross(t, [1.0, 0.0, 0.0])
+    return d / np.linalg.norm(d)
+
+
+def horizontal_tie_break(direction: tuple[float, float, float], tangent: np.ndarray) -> np.ndarray:
+    """Unit horizontal push-out direction used where a reference point sits on a cylinder's
+    axis: `tie_break_normal` of the horizontal parts of `direction` and the path tangent (+x if
+    both vanish)."""
+    d, t = np.array([*direction[:2], 0.0]), np.append(np.asarray(tangent, float)[:2], 0.0)
+    if np.linalg.norm(d) == 0 and np.linalg.norm(t) == 0:
+        return np.array([1.0, 0.0, 0.0])
+    return tie_break_normal(tuple(d), t)
 
 
 def separation(
@@ -292,4 +324,6 @@ __all__ = [
     "obstacle_from_mapping",
     "separation",
     "support_clearance",
+    "tie_break_normal",
+    "horizontal_tie_break",
 ]

@@ -10,9 +10,9 @@ import cvxpy as cp
 import numpy as np
 import pandas as pd
 
-from jaxscp.config import ConfigError, Scenario, ScpConfig
-from jaxscp.dynamics import NU, NX, foh_map, intra_interval_maps
-from jaxscp.obstacles import DEGENERATE, Cylinder, Sphere
+from jaxscp.config import Scenario, ScpConfig
+from jaxscp.dynamics import NU, NX
+from jaxscp.subproblem import Lowered, form, lower
 from jaxscp.trajectory import Trajectory
 
 ACCEPTED_STATUSES = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
@@ -100,7 +100,9 @@ def straight_line(segment: Segment, scenario: Scenario) -> Trajectory:
 
 
 class ConvexSubproblem:
-    """The convex subproblem of thesis section 4 for a fixed horizon, as a DPP cvxpy problem."""
+    """The convex subproblem of thesis section 4 for a fixed horizon, as a DPP cvxpy problem
+    built once from its `jaxscp.subproblem.Form`; `load` sets its Parameters from a
+    `jaxscp.subproblem.Lowered`."""
 
     def __init__(
         self,
@@ -113,20 +115,12 @@ class ConvexSubproblem:
         terminal: str,
     ):
         self.scenario, self.config, self.n_intervals = scenario, config, n_intervals
-        if config.obstacle_linearization == "barrier":
-            for j, obstacle in enumerate(scenario.obstacles):
-                if not isinstance(obstacle, Sphere):
-                    raise ConfigError(
-                        f"scp.obstacle_linearization: 'barrier' is defined for spheres only, "
-                        f"obstacles[{j}] is a {type(obstacle).__name__.lower()}"
-                    )
+        self.form = f = form(scenario, config, n_intervals)
+        self.n_walls, self.terminal = n_walls, terminal
         N, K, J = n_intervals, n_intervals + 1, len(scenario.obstacles)
         P = config.points_per_interval
-        step = foh_map(scenario)
-        self.taus = scenario.dt * np.arange(1, P + 1) / (P + 1)  # (P,), s, strictly inside
-        self.intra = intra_interval_maps(scenario, self.taus)
-        self.z_gravity = step.z
-        self.n_points = K + N * P
+        self.intra = f.inner
+        self.n_points = f.n_points
 
         X = cp.Variable((K, NX), name="x")
         U = cp.Variable((K, NU), name="u")
@@ -152,43 +146,37 @@ class ConvexSubproblem:
         points = [X[:, :3]]
         for j in range(P):
             points.append(
-                X[:-1] @ self.intra.A[j, :3].T
-                + U[:-1] @ self.intra.B_minus[j, :3].T
-                + U[1:] @ self.intra.B_plus[j, :3].T
+                X[:-1] @ f.inner.A[j, :3].T
+                + U[:-1] @ f.inner.B_minus[j, :3].T
+                + U[1:] @ f.inner.B_plus[j, :3].T
             )
         positions = cp.vstack(points) if P else points[0]
 
-        c = config
         cost = (
-            c.w_trust * (cp.sum_squares(dX) + cp.sum_squares(dU))
-            + c.w_fuel * cp.sum(cp.norm(U[:-1], 2, axis=1))
-            + c.w_virtual * cp.sum(cp.abs(nu_dyn))
-            + c.w_terminal * cp.sum_squares(X[N] - self.x_final)
+            f.w_trust * (cp.sum_squares(dX) + cp.sum_squares(dU))
+            + f.w_fuel * cp.sum(cp.norm(U[:-1], 2, axis=1))
+            + f.w_virtual * cp.sum(cp.abs(nu_dyn))
+            + f.w_terminal * cp.sum_squares(X[N] - self.x_final)
         )
         if J:
-            cost += c.w_slack * sum(cp.sum_squares(v) for v in nu_obs)
+            cost += f.w_slack * sum(cp.sum_squares(v) for v in nu_obs)
         if n_walls:
-            cost += c.w_wall * sum(cp.sum(e) for e in eps)
+            cost += f.w_wall * sum(cp.sum(e) for e in eps)
         cons = [
             dX == X - self.x_ref,
             dU == U - self.u_ref,
             X[0] == self.x_init,
-            X[1:]
-            == X[:-1] @ step.A.T
-            + U[:-1] @ step.B_minus.T
-            + U[1:] @ step.B_plus.T
-            + self.z
-            + nu_dyn,
-            cp.norm(dX[1:, :3], 1, axis=1) <= c.trust_radius,  # x_0 is fixed
-            U >= np.array(scenario.u_min),
-            U <= np.array(scenario.u_max),
-            X >= np.array(scenario.x_min),
-            X <= np.array(scenario.x_max),
+            X[1:] == X[:-1] @ f.A.T + U[:-1] @ f.B_minus.T + U[1:] @ f.B_plus.T + self.z + nu_dyn,
+            cp.norm(dX[1:, :3], 1, axis=1) <= f.trust_radius,  # x_0 is fixed
+            U >= f.u_min,
+            U <= f.u_max,
+            X >= f.x_min,
+            X <= f.x_max,
         ]
         if terminal == "hard":
             cons.append(X[N] == self.x_final)
         elif terminal == "exact":  # an exact penalty: the hard solution whenever one exists
-            cost += c.w_terminal_exact * cp.norm(X[N] - self.x_final, 1)
+            cost += f.w_terminal_exact * cp.norm(X[N] - self.x_final, 1)
         elif terminal != "soft":
             raise ValueError(f"terminal: must be 'hard', 'soft' or 'exact', got {terminal!r}")
         if self.u_init is not None:
@@ -199,79 +187,48 @@ class ConvexSubproblem:
             cons.append(cp.sum(cp.multiply(a, positions), axis=1) >= b - v)
         for a, b, e in zip(self.wall_a, self.wall_b, eps):
             cons.append(X[:, :3] @ a <= b + e)
-        s = scenario
-        if s.thrust_min is not None or s.thrust_max is not None or s.tilt_max_deg is not None:
+        if f.thrust_min is not None or f.thrust_max is not None or f.tilt_max_deg is not None:
             sigma = cp.Variable(K, name="sigma")
             cons.append(cp.norm(U, 2, axis=1) <= sigma)
-            if s.thrust_min is not None:
-                cons.append(sigma >= s.thrust_min)
-            if s.thrust_max is not None:
-                cons.append(sigma <= s.thrust_max)
-            if s.tilt_max_deg is not None:
-                cons.append(sigma * np.cos(np.deg2rad(s.tilt_max_deg)) <= U[:, 2])
+            if f.thrust_min is not None:
+                cons.append(sigma >= f.thrust_min)
+            if f.thrust_max is not None:
+                cons.append(sigma <= f.thrust_max)
+            if f.tilt_max_deg is not None:
+                cons.append(sigma * np.cos(np.deg2rad(f.tilt_max_deg)) <= U[:, 2])
         self.X, self.U, self.nu_dyn = X, U, nu_dyn
         self.problem = cp.Problem(cp.Minimize(cost), cons)
         if not self.problem.is_dcp(dpp=True):
             raise AssertionError("SCP subproblem is not DPP")
 
-    def reference_points(self, ref: Trajectory, offsets: np.ndarray) -> np.ndarray:
-        """Positions (n_points, 3) of the reference at the nodes and intermediate points, given
-        the intermediate points' constant offsets (P, N, 3) from `point_offsets`."""
-        x, u = np.asarray(ref.x), np.asarray(ref.u)
-        m = self.intra
-        inner = (
-            np.einsum("jab,kb->jka", m.A[:, :3], x[:-1])
-            + np.einsum("jab,kb->jka", m.B_minus[:, :3], u[:-1])
-            + np.einsum("jab,kb->jka", m.B_plus[:, :3], u[1:])
-            + offsets
-        )
-        return np.vstack([x[:, :3], inner.reshape(-1, 3)])
+    def lower(self, segment: Segment, reference: Trajectory) -> Lowered:
+        """`segment`'s subproblem linearised about `reference`, as data."""
+        return lower(self.form, self.scenario, self.config, segment, reference)
 
-    def point_offsets(self, z_offset: np.ndarray) -> np.ndarray:
-        """Constant offsets (P, N, 3) of the intermediate positions: gravity plus the interval's
-        extra affine term, taken in proportion to tau / dt."""
-        frac = (self.taus / self.scenario.dt)[:, None, None]
-        return self.intra.z[:, None, :3] + frac * z_offset[None, :, :3]
-
-    def linearize_obstacles(self, ref: Trajectory, segment: Segment) -> None:
-        """Set obstacle rows a . p >= b - nu from the reference trajectory."""
-        if not self.obs_a:
-            return
-        scen, cfg = self.scenario, self.config
-        inner_offsets = self.point_offsets(self._z_offset(segment))
-        p_ref = self.reference_points(ref, inner_offsets)
-        offsets = np.concatenate(
-            [np.zeros((self.n_intervals + 1, 3)), inner_offsets.reshape(-1, 3)]
-        )
-        tangent = np.asarray(segment.x_final[:3]) - np.asarray(segment.x_init[:3])
-        tie_break = tie_break_normal(cfg.tie_break_direction, tangent)
-        radial = horizontal_tie_break(cfg.tie_break_direction, tangent)
-        slab = (scen.x_min[2], scen.x_max[2])  # m, the heights the state box allows
-        for j, obstacle in enumerate(scen.obstacles):
-            grown = obstacle.inflated(cfg.clearance_buffer).inflated(segment.radius_margin)
-            grown = grown.seen_from_slab(*slab)
-            a, b = grown.halfspace(p_ref, radial if isinstance(grown, Cylinder) else tie_break)
-            if cfg.obstacle_linearization == "barrier":
-                a, b = _barrier_rows(grown, p_ref, a, b)
-            self.obs_a[j].value = a
-            self.obs_b[j].value = b - np.sum(a * offsets, axis=1)
-
-    def _z_offset(self, segment: Segment) -> np.ndarray:
-        if segment.z_offset is None:
-            return np.zeros((self.n_intervals, NX))
-        return np.asarray(segment.z_offset, dtype=float)
-
-    def set_segment(self, segment: Segment) -> None:
-        self.x_init.value = np.asarray(segment.x_init, dtype=float)
-        self.x_final.value = np.asarray(segment.x_final, dtype=float)
-        self.z.value = self.z_gravity[None, :] + self._z_offset(segment)
+    def load(self, data: Lowered) -> None:
+        """Set every Parameter from `data`, a subproblem of this structure. The obstacle rows
+        enter as a . (p - offset) >= b - a . offset (the positions' constant parts moved to the
+        right-hand side)."""
+        structure = (len(data.wall_offset), data.u_init is not None, data.u_final is not None)
+        mine = (self.n_walls, self.u_init is not None, self.u_final is not None)
+        if data.form is not self.form or structure != mine or data.terminal != self.terminal:
+            raise ValueError("load: the data is another structure's subproblem")
+        self.x_ref.value = data.x_ref
+        self.u_ref.value = data.u_ref
+        self.x_init.value = data.x_init
+        self.x_final.value = data.x_final
+        self.z.value = data.z
         if self.u_init is not None:
-            self.u_init.value = np.asarray(segment.u_init, dtype=float)
+            self.u_init.value = data.u_init
         if self.u_final is not None:
-            self.u_final.value = np.asarray(segment.u_final, dtype=float)
-        for a, b, wall in zip(self.wall_a, self.wall_b, segment.walls):
-            a.value = np.asarray(wall.normal, dtype=float)
-            b.value = float(wall.offset)
+            self.u_final.value = data.u_final
+        rows = data.obstacles
+        for j, (a, b) in enumerate(zip(self.obs_a, self.obs_b)):
+            a.value = rows.a[j]
+            b.value = rows.b[j] - np.sum(rows.a[j] * data.offsets, axis=1)
+        for i, (a, b) in enumerate(zip(self.wall_a, self.wall_b)):
+            a.value = data.wall_normal[i]
+            b.value = data.wall_offset[i]
 
     def solve(self) -> tuple[str, float]:
         """Solve with the configured solver; returns (status, wall seconds)."""
@@ -281,46 +238,6 @@ class ConvexSubproblem:
         except cp.SolverError as err:
             return f"solver_error: {err}".splitlines()[0], time.perf_counter() - t0
         return str(self.problem.status), time.perf_counter() - t0
-
-
-def _barrier_rows(
-    sphere: Sphere, p_ref: np.ndarray, a_sd: np.ndarray, b_sd: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The rows of the barrier 1 - |p - c|^2 / R^2 <= 0 linearised about p_ref; at the centre,
-    where its gradient vanishes, the signed-distance rows (a_sd, b_sd)."""
-    center, R = np.asarray(sphere.center), sphere.radius
-    diff = p_ref - center
-    dist = np.linalg.norm(diff, axis=1)
-    degenerate = dist < DEGENERATE * R
-    g = 1.0 - dist**2 / R**2
-    a = 2.0 * diff / R**2
-    b = g + np.sum(a * p_ref, axis=1)
-    a[degenerate] = a_sd[degenerate]
-    b[degenerate] = b_sd[degenerate]
-    return a, b
-
-
-def tie_break_normal(direction: tuple[float, float, float], tangent: np.ndarray) -> np.ndarray:
-    """Unit push-out direction used where the reference sits exactly on a sphere's centre:
-    `direction` with its component along the path tangent removed."""
-    d = np.asarray(direction, dtype=float)
-    t = np.asarray(tangent, dtype=float)
-    if np.linalg.norm(t) > 0:
-        t = t / np.linalg.norm(t)
-        d = d - (d @ t) * t
-    if np.linalg.norm(d) < 1e-12:
-        d = np.cross(t, [0.0, 0.0, 1.0]) if abs(t[2]) < 0.9 else np.cross(t, [1.0, 0.0, 0.0])
-    return d / np.linalg.norm(d)
-
-
-def horizontal_tie_break(direction: tuple[float, float, float], tangent: np.ndarray) -> np.ndarray:
-    """Unit horizontal push-out direction used where the reference sits on a cylinder's axis:
-    `tie_break_normal` of the horizontal parts of `direction` and the path tangent (+x if
-    both vanish)."""
-    d, t = np.array([*direction[:2], 0.0]), np.append(np.asarray(tangent, float)[:2], 0.0)
-    if np.linalg.norm(d) == 0 and np.linalg.norm(t) == 0:
-        return np.array([1.0, 0.0, 0.0])
-    return tie_break_normal(tuple(d), t)
 
 
 def converged(history: list[ScpIteration], config: ScpConfig) -> bool:
@@ -366,16 +283,14 @@ class ScpEngine:
             sub.problem._solver_cache.clear()
 
     def subproblem_for(self, segment: Segment) -> ConvexSubproblem:
-        """The cached subproblem matching `segment`'s structure, its data set from `segment`."""
-        sub = self.subproblem(
+        """The cached subproblem matching `segment`'s structure."""
+        return self.subproblem(
             segment.n_intervals,
             len(segment.walls),
             segment.u_init is not None,
             segment.u_final is not None,
             segment.terminal,
         )
-        sub.set_segment(segment)
-        return sub
 
     def solve_once(self, segment: Segment, reference: Trajectory) -> ScpResult:
         """One convex subproblem linearised about `reference` (tracking-style replanning)."""
@@ -395,9 +310,7 @@ class ScpEngine:
         t = segment.t0 + self.scenario.dt * np.arange(segment.n_intervals + 1)
         history: list[ScpIteration] = []
         for i in range(1, max_iterations + 1):
-            sub.x_ref.value = np.asarray(ref.x, dtype=float)
-            sub.u_ref.value = np.asarray(ref.u, dtype=float)
-            sub.linearize_obstacles(ref, segment)
+            sub.load(sub.lower(segment, ref))
             status, seconds = sub.solve()
             if status not in ACCEPTED_STATUSES:
                 history.append(

@@ -410,33 +410,51 @@ def test_batched_tracking_on_pillars_equals_the_cvxpy_closed_loop(pillar_plan):
     assert want < 0  # the flight grazes a pillar: the clearance is the pillar's
 
 
-def test_batched_obstacle_rows_of_spheres_are_the_tangent_planes(paper):
+def test_obstacle_rows_of_spheres_are_the_tangent_planes(paper):
     """Sphere rows: a = n / R, b = 1 + n . c / R, gap = |p - c| - R (R grown by the buffer and
     the margin), bit for bit; a pillar's are its own half-space, the barrier refused."""
-    from jaxscp.batched.qp import _obstacle_rows
     from jaxscp.config import ScpConfig
+    from jaxscp.subproblem import obstacle_rows
 
     scenario, scp = paper.scenario, paper.scp
     p = np.random.default_rng(3).normal(scale=3.0, size=(50, 3))
-    a, b, gap = _obstacle_rows(scenario, scp, p, 0.5)
+    tangent = np.array([1.0, 0.0, 0.0])
+    rows = obstacle_rows(scenario, scp, p, 0.5, tangent)
+    assert not rows.tie_break.any()
     for j, sphere in enumerate(scenario.obstacles):
         c, R = np.asarray(sphere.center), sphere.radius + scp.clearance_buffer + 0.5
         d = np.linalg.norm(p - c, axis=1)
         n = (p - c) / d[:, None]
-        np.testing.assert_array_equal(a[j], n / R)
-        np.testing.assert_array_equal(b[j], 1.0 + n @ c / R)
-        np.testing.assert_array_equal(gap[j], d - R)
+        np.testing.assert_array_equal(rows.a[j], n / R)
+        np.testing.assert_array_equal(rows.b[j], 1.0 + n @ c / R)
+        np.testing.assert_array_equal(rows.gap[j], d - R)
     pillars = pillar_scenario()  # flown in z = 0: the capped pillar's caps are out of reach
-    a, b, gap = _obstacle_rows(pillars, ScpConfig(clearance_buffer=0.1), p, 0.2)
+    rows = obstacle_rows(pillars, ScpConfig(clearance_buffer=0.1), p, 0.2, tangent)
     for j, (c, R) in {0: ((-5.0, -0.8), 1.8), 2: ((5.0, 0.9), 1.9)}.items():
         rho = np.hypot(p[:, 0] - c[0], p[:, 1] - c[1])
         n = np.column_stack([(p[:, 0] - c[0]) / rho, (p[:, 1] - c[1]) / rho, 0 * rho])
-        np.testing.assert_allclose(a[j], n / R, atol=1e-15)
-        np.testing.assert_allclose(b[j], 1.0 + n[:, :2] @ c / R, atol=1e-12)
-        np.testing.assert_allclose(gap[j], rho - R, atol=1e-12)
+        np.testing.assert_allclose(rows.a[j], n / R, atol=1e-15)
+        np.testing.assert_allclose(rows.b[j], 1.0 + n[:, :2] @ c / R, atol=1e-12)
+        np.testing.assert_allclose(rows.gap[j], rho - R, atol=1e-12)
     with pytest.raises(ConfigError, match="barrier.*spheres only") as err:
-        _obstacle_rows(pillars, ScpConfig(obstacle_linearization="barrier"), p, 0.0)
+        obstacle_rows(pillars, ScpConfig(obstacle_linearization="barrier"), p, 0.0, tangent)
     assert "\n" not in str(err.value)
+
+
+def test_points_on_a_centre_or_axis_take_the_tie_break(paper):
+    """A position on a sphere's centre or a pillar's axis is flagged and pushed out along the
+    tie-break direction less its part along the path (here y, the path along x)."""
+    from jaxscp.config import ScpConfig
+    from jaxscp.subproblem import obstacle_rows
+
+    pillars = pillar_scenario()
+    p = np.array([[-5.0, -0.8, 0.0], [0.0, 0.3, 0.0], [5.0, 0.9, 0.0], [1.0, 1.0, 0.0]])
+    cfg = ScpConfig(clearance_buffer=0.0, tie_break_direction=(1.0, 1.0, 0.0))
+    rows = obstacle_rows(pillars, cfg, p, 0.0, np.array([10.0, 0.0, 0.0]))
+    np.testing.assert_array_equal(rows.tie_break, np.eye(3, 4, dtype=bool))
+    for j, R in enumerate((1.5, 1.2, 1.6)):
+        np.testing.assert_allclose(rows.a[j, j], np.array([0.0, 1.0, 0.0]) / R, atol=1e-15)
+        assert rows.a[j, j] @ p[j] - rows.b[j, j] == pytest.approx(-1.0, abs=1e-12)
 
 
 def test_monte_carlo_refuses_receding_scp_on_pillars_before_any_work():

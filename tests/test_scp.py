@@ -261,7 +261,7 @@ def test_degenerate_tie_break_at_obstacle_centre(paper, linearization, direction
     center = np.asarray(scen.obstacles[1].center)
     np.testing.assert_array_equal(guess.x[10, :3], center)  # the thesis's degenerate guess
     sub = ConvexSubproblem(scen, cfg, scen.n_intervals, 0, True, True, "hard")
-    sub.linearize_obstacles(guess, seg)
+    sub.load(sub.lower(seg, guess))
     a, b = sub.obs_a[1].value[10], sub.obs_b[1].value[10]
     assert np.all(np.isfinite(a)) and np.isfinite(b)
     n = a / np.linalg.norm(a)
@@ -286,7 +286,7 @@ def test_linearisation_rows_match_the_constraint_function(paper, nominal, linear
     P, N = cfg.points_per_interval, scen.n_intervals
     sub = ConvexSubproblem(scen, cfg, N, 0, True, True, "hard")
     seg = nominal_segment(scen)
-    sub.linearize_obstacles(nominal, seg)
+    sub.load(sub.lower(seg, nominal))
     taus = scen.dt * np.arange(1, P + 1) / (P + 1)
     inner = path_positions(scen, nominal.x, nominal.u, taus)  # (N, P, 3)
     points = np.vstack([np.asarray(nominal.x)[:, :3], inner.transpose(1, 0, 2).reshape(-1, 3)])

@@ -1,8 +1,9 @@
 """A batched fixed-structure ADMM solver, with an active-set polish, for the tracking-style SCP
 subproblem.
 
-The subproblem of `jaxscp.scp.ConvexSubproblem` (soft terminal, no walls, first control fixed)
-is rebuilt here from the scenario, the SCP settings and the reference, in the form
+The SCP subproblem lowered by `jaxscp.subproblem.lower` (the data `jaxscp.scp.ConvexSubproblem`
+sets its Parameters from; here with a soft terminal, no walls, the first control fixed) is
+packed by `node_layout` into the form
 
     minimise  1/2 x'Px + q'x + g(Ax + c),   c = c0 + C theta,   theta = (x_obs, u_prev),
 
@@ -47,9 +48,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxscp.config import ConfigError, Scenario, ScpConfig
-from jaxscp.dynamics import NU, NX, foh_map, intra_interval_maps
-from jaxscp.obstacles import DEGENERATE, Cylinder
+from jaxscp.dynamics import NU, NX
+from jaxscp.subproblem import Form, Lowered
 
 BIG = 1.0e20  # bound of an inactive row
 NT = NX + NU  # per-sample data theta = (x_obs, u_prev)
@@ -147,94 +147,51 @@ class NodeLayout:
     """A node's problem in numpy before padding, with the keys that match its entries and rows
     to the next node's (stage i here is stage i - 1 there)."""
 
+    form: Form  # the weights and the trust radius
     arrays: dict[str, np.ndarray]
     x_keys: list[tuple]
     row_keys: dict[str, list[tuple]]  # per row block
 
 
-def _check_supported(scenario: Scenario) -> None:
-    s = scenario
-    if s.thrust_min is not None or s.thrust_max is not None or s.tilt_max_deg is not None:
+def _check_supported(data: Lowered) -> None:
+    f = data.form
+    if f.thrust_min is not None or f.thrust_max is not None or f.tilt_max_deg is not None:
         raise NotImplementedError(
             "batched tracking solver: thrust magnitude and tilt constraints are not supported"
         )
+    if data.terminal != "soft" or data.u_init is None or data.u_final is not None:
+        raise ValueError("batched tracking solver: a soft terminal, u_init fixed, u_final free")
+    if len(data.wall_offset):
+        raise NotImplementedError("batched tracking solver: walls are not supported")
+    if np.any(data.obstacles.tie_break[:, 1:]):  # its direction needs x_obs; a nominal never
+        raise ValueError(  # gets here
+            "batched tracking solver: a reference point is on an obstacle's centre or axis"
+        )
 
 
-def _obstacle_rows(
-    scenario: Scenario, config: ScpConfig, p_ref: np.ndarray, margin: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Linearised rows a . p >= b (J, n_points, 3), (J, n_points) about positions p_ref, and
-    the reference's signed distance to each grown obstacle (J, n_points): every obstacle
-    grown by the clearance buffer and `margin` and seen from the state box's heights, its own
-    half-space, as `jaxscp.scp.ConvexSubproblem` linearises it."""
-    slab = (scenario.x_min[2], scenario.x_max[2])  # m, the heights the state box allows
-    a_all, b_all, gap = [], [], []
-    for j, obstacle in enumerate(scenario.obstacles):
-        grown = obstacle.inflated(config.clearance_buffer).inflated(margin)
-        grown = grown.seen_from_slab(*slab)
-        if isinstance(grown, Cylinder):
-            axis = np.asarray(grown.center, dtype=float)
-            dist = np.linalg.norm(p_ref[:, :2] - axis, axis=1)
-        else:
-            dist = np.linalg.norm(p_ref - np.asarray(grown.center, dtype=float), axis=1)
-        if np.any(dist < DEGENERATE * grown.radius):  # scp.py's tie-break needs x_obs; a
-            raise ValueError(  # nominal never gets here
-                "batched tracking solver: a reference point is on an obstacle's centre or axis"
-            )
-        if config.obstacle_linearization == "signed_distance":
-            a, b = grown.halfspace(p_ref)
-        elif isinstance(grown, Cylinder):
-            raise ConfigError(
-                f"scp.obstacle_linearization: 'barrier' is defined for spheres only, "
-                f"obstacles[{j}] is a cylinder"
-            )
-        else:
-            center, R = np.asarray(grown.center, dtype=float), grown.radius
-            a = 2.0 * (p_ref - center) / R**2
-            b = 1.0 - dist**2 / R**2 + np.sum(a * p_ref, axis=1)
-        a_all.append(a)
-        b_all.append(b)
-        gap.append(grown.signed_distance(p_ref))
-    J, n = len(scenario.obstacles), len(p_ref)
-    return (
-        np.array(a_all).reshape(J, n, 3),
-        np.array(b_all).reshape(J, n),
-        np.array(gap).reshape(J, n),
-    )
-
-
-def node_layout(
-    scenario: Scenario,
-    config: ScpConfig,
-    x_ref: np.ndarray,
-    u_ref: np.ndarray,
-    horizon: int,
-    margin: float,
-    settings: AdmmSettings,
-) -> NodeLayout:
-    """The subproblem linearised about the reference (H + 1 nodes, H <= horizon), towards the
-    reference's last state (soft terminal), `margin` added to every obstacle radius."""
-    _check_supported(scenario)
-    x_ref, u_ref = np.asarray(x_ref, dtype=float), np.asarray(u_ref, dtype=float)
-    H, Hm, c, s = len(x_ref) - 1, horizon, config, settings
+def node_layout(data: Lowered, horizon: int, settings: AdmmSettings) -> NodeLayout:
+    """The lowered subproblem (H + 1 nodes, H <= horizon) in the solver's form; its X_0 and
+    U_0 are the sample's theta (the lowered x_init and u_init are not read)."""
+    _check_supported(data)
+    f, x_ref, u_ref = data.form, data.x_ref, data.u_ref
+    H, Hm, s = f.n_intervals, horizon, settings
     if not 1 <= H <= Hm:
         raise ValueError(f"reference of {H} intervals for horizon {Hm}")
     K = Hm + 1
     nv = NT * K
     X = np.arange(NX * K).reshape(K, NX)  # full-vector index of each state entry
     U = NX * K + np.arange(NU * K).reshape(K, NU)
-    x_lo, x_hi = np.asarray(scenario.x_min, float), np.asarray(scenario.x_max, float)
-    u_lo, u_hi = np.asarray(scenario.u_min, float), np.asarray(scenario.u_max, float)
+    x_lo, x_hi, u_lo, u_hi = f.x_min, f.x_max, f.u_min, f.u_max
     v_keys = [("x", i, a) for i in range(K) for a in range(NX)]
     v_keys += [("u", i, a) for i in range(K) for a in range(NU)]
 
     # Quadratic terms over the full vector: 1/2 v'Pv + q'v; the full reference v_ref.
     P, q, v_ref = np.ones(nv), np.zeros(nv), np.zeros(nv)
     for i in range(H + 1):
-        P[X[i]], q[X[i]], v_ref[X[i]] = 2 * c.w_trust, -2 * c.w_trust * x_ref[i], x_ref[i]
-        P[U[i]], q[U[i]], v_ref[U[i]] = 2 * c.w_trust, -2 * c.w_trust * u_ref[i], u_ref[i]
-    P[X[H]] += 2 * c.w_terminal
-    q[X[H]] += -2 * c.w_terminal * x_ref[H]
+        P[X[i]], q[X[i]], v_ref[X[i]] = 2 * f.w_trust, -2 * f.w_trust * x_ref[i], x_ref[i]
+        P[U[i]], q[U[i]], v_ref[U[i]] = 2 * f.w_trust, -2 * f.w_trust * u_ref[i], u_ref[i]
+    P[X[H]] += 2 * f.w_terminal
+    q[X[H]] += -2 * f.w_terminal * data.x_final
     lo_v, hi_v = np.full(nv, -BIG), np.full(nv, BIG)
     for i in range(H + 1):
         lo_v[X[i]], hi_v[X[i]], lo_v[U[i]], hi_v[U[i]] = x_lo, x_hi, u_lo, u_hi
@@ -258,14 +215,13 @@ def node_layout(
         """Rows G v + g0 over the full vector as (A, c0, C) over (x, theta)."""
         return G @ S, G @ e0 + g0, G @ T
 
-    step = foh_map(scenario)
     dyn, dyn_g = np.zeros((Hm, NX, nv)), np.zeros((Hm, NX))
     for i in range(H):
         dyn[i][:, X[i + 1]] = np.eye(NX)
-        dyn[i][:, X[i]] = -step.A
-        dyn[i][:, U[i]] = -step.B_minus
-        dyn[i][:, U[i + 1]] = -step.B_plus
-        dyn_g[i] = -step.z
+        dyn[i][:, X[i]] = -f.A
+        dyn[i][:, U[i]] = -f.B_minus
+        dyn[i][:, U[i + 1]] = -f.B_plus
+        dyn_g[i] = -data.z[i]
     fuel = np.zeros((Hm - 1, NU, nv))
     for i in range(1, H):
         fuel[i - 1][:, U[i]] = np.eye(NU)
@@ -281,29 +237,25 @@ def node_layout(
     bounded = (lo_v > -BIG)[free]
     eye = np.eye(nv)[free]
 
-    # Obstacle rows at nodes 1..H and the inner points of intervals 0..H-1.
-    Pn = c.points_per_interval
-    intra = intra_interval_maps(scenario, scenario.dt * np.arange(1, Pn + 1) / (Pn + 1))
+    # Obstacle rows at nodes 1..H and the inner points of intervals 0..H-1 (the lowered rows
+    # but node 0's, constant): a . (G v + offset) >= b.
+    m = f.inner
     pts, keys = [], []
     for i in range(1, H + 1):
         G = np.zeros((3, nv))
         G[:, X[i][:3]] = np.eye(3)
-        pts.append((G, np.zeros(3)))
+        pts.append(G)
         keys.append(("node", i))
-    for j in range(Pn):
+    for j in range(len(f.taus)):
         for i in range(H):
             G = np.zeros((3, nv))
-            G[:, X[i]], G[:, U[i]], G[:, U[i + 1]] = (
-                intra.A[j, :3],
-                intra.B_minus[j, :3],
-                intra.B_plus[j, :3],
-            )
-            pts.append((G, intra.z[j, :3]))
+            G[:, X[i]], G[:, U[i]], G[:, U[i + 1]] = m.A[j, :3], m.B_minus[j, :3], m.B_plus[j, :3]
+            pts.append(G)
             keys.append(("inner", j, i))
-    p_ref = np.array([G @ v_ref + g for G, g in pts])
-    obs_a, obs_b, gap = _obstacle_rows(scenario, c, p_ref, margin)
-    obs_G = np.einsum("jpa,pav->jpv", obs_a, np.array([G for G, _ in pts]))
-    obs_g0 = np.einsum("jpa,pa->jp", obs_a, np.array([g for _, g in pts]))
+    keep_out = data.obstacles
+    obs_a, obs_b, gap = keep_out.a[:, 1:], keep_out.b[:, 1:], keep_out.gap[:, 1:]
+    obs_G = np.einsum("jpa,pav->jpv", obs_a, np.array(pts).reshape(-1, 3, nv))
+    obs_g0 = np.einsum("jpa,pa->jp", obs_a, data.offsets[1:])
 
     blocks = {
         "dyn": (*rows(dyn.reshape(-1, nv), dyn_g.ravel()), None, None),
@@ -324,12 +276,12 @@ def node_layout(
         np.concatenate([lo_v[free][chk_box], obs_b.ravel()[~solved]]),
         np.concatenate([hi_v[free][chk_box], np.full(int(np.sum(~solved)), BIG)]),
     )
-    obs_keys = [("obs", j, *k) for j in range(len(scenario.obstacles)) for k in keys]
+    obs_keys = [("obs", j, *k) for j in range(len(obs_a)) for k in keys]
     row_keys = {
         "dyn": [("dyn", i, a) for i in range(Hm) for a in range(NX)],
         "fuel": [("fuel", i, a) for i in range(1, Hm) for a in range(NU)],
         "trust": [("trust", i, a) for i in range(Hm) for a in range(3)],
-        "box": [v_keys[f] for f in free[near & bounded]],
+        "box": [v_keys[k] for k in free[near & bounded]],
         "obs": [k for k, keep in zip(obs_keys, solved) if keep],
     }
     v_guess = np.where(fixed, 0.0, v_ref)
@@ -342,7 +294,8 @@ def node_layout(
             arrays[f"{name}_lo"] = lo_
         if hi_ is not None:
             arrays[f"{name}_hi"] = hi_
-    return NodeLayout(arrays=arrays, x_keys=[v_keys[f] for f in free], row_keys=row_keys)
+    x_keys = [v_keys[k] for k in free]
+    return NodeLayout(form=f, arrays=arrays, x_keys=x_keys, row_keys=row_keys)
 
 
 def _shift(keys: list, previous: list) -> np.ndarray:
@@ -372,9 +325,7 @@ def _pad(arrays: dict[str, np.ndarray], name: str, size: int) -> tuple:
     )
 
 
-def stack_layouts(
-    scenario: Scenario, config: ScpConfig, layouts: list[NodeLayout], settings: AdmmSettings
-) -> QpData:
+def stack_layouts(layouts: list[NodeLayout], settings: AdmmSettings) -> QpData:
     """Pad every node's rows to common block sizes, form the shared factorisations and the
     warm-start maps, and stack along a leading node axis."""
     s = settings
@@ -435,10 +386,10 @@ def stack_layouts(
                 n_fuel=len(a["fuel_c0"]),
                 n_trust=len(a["trust_c0"]),
                 n_box=sizes["box"],
-                w_virtual=float(config.w_virtual),
-                w_fuel=float(config.w_fuel),
-                w_slack=float(config.w_slack),
-                trust_radius=float(config.trust_radius),
+                w_virtual=lay.form.w_virtual,
+                w_fuel=lay.form.w_fuel,
+                w_slack=lay.form.w_slack,
+                trust_radius=lay.form.trust_radius,
             )
         )
         previous_keys, previous_x = keys, lay.x_keys

@@ -52,8 +52,9 @@ import numpy as np
 
 from jaxscp.batched.qp import project_l1_ball
 from jaxscp.config import Scenario, ScpConfig
-from jaxscp.dynamics import NU, NX, foh_map, intra_interval_maps
+from jaxscp.dynamics import NU, NX
 from jaxscp.simulate import SubstepMaps, propagate_interval, saturate
+from jaxscp.subproblem import form
 from jaxscp.trajectory import Trajectory
 
 NS = NX + NU  # entries per stage, s_i = (X_i, U_i)
@@ -152,10 +153,8 @@ def make_plant(
         raise ValueError(f"terminal: must be 'hard' or 'exact', got {terminal!r}")
     if s.u_final is None:
         raise NotImplementedError("batched receding solver: needs a fixed final force")
-    step = foh_map(s)
-    Pn = config.points_per_interval
-    taus = s.dt * np.arange(1, Pn + 1) / (Pn + 1)
-    intra = intra_interval_maps(s, taus)
+    fm = form(s, config, s.n_intervals)
+    Pn, intra = len(fm.taus), fm.inner
     # One inert wall row when there is none: every variant shares one compiled program.
     wall_n = np.array([w.normal for w in walls] or [(0.0, 0.0, 0.0)], float)
     wall_b = np.array([w.offset for w in walls] or [BIG], float)
@@ -168,21 +167,21 @@ def make_plant(
     rho[lay["box"]] = settings.rho_box
     rho[lay["obs"]] = settings.rho_obs
     rho[lay["wall"]] = settings.rho_wall
-    lo = np.concatenate([s.x_min, s.u_min]).astype(float)
-    hi = np.concatenate([s.x_max, s.u_max]).astype(float)
-    pinned = np.concatenate([np.asarray(s.x_min) == np.asarray(s.x_max), np.zeros(NU, bool)])
+    lo = np.concatenate([fm.x_min, fm.u_min])
+    hi = np.concatenate([fm.x_max, fm.u_max])
+    pinned = np.concatenate([fm.x_min == fm.x_max, np.zeros(NU, bool)])
     c = config
     f = jnp.asarray
     return Plant(
-        A=f(step.A),
-        B_minus=f(step.B_minus),
-        B_plus=f(step.B_plus),
-        z=f(step.z),
+        A=f(fm.A),
+        B_minus=f(fm.B_minus),
+        B_plus=f(fm.B_plus),
+        z=f(fm.z_gravity),
         iA=f(intra.A[:, :3]).reshape(Pn, 3, NX),
         iB_minus=f(intra.B_minus[:, :3]).reshape(Pn, 3, NU),
         iB_plus=f(intra.B_plus[:, :3]).reshape(Pn, 3, NU),
         iz=f(intra.z[:, :3]).reshape(Pn, 3),
-        frac=f(taus / s.dt),
+        frac=f(fm.taus / s.dt),
         lo=f(lo),
         hi=f(hi),
         pinned=f(pinned),
@@ -195,7 +194,7 @@ def make_plant(
         wall_b=f(wall_b.reshape(W)),
         rho=f(rho),
         weights={
-            k: f(float(getattr(c, k)))
+            k: f(getattr(fm, k))
             for k in (
                 "w_trust",
                 "w_fuel",
@@ -206,7 +205,7 @@ def make_plant(
                 "w_wall",
             )
         },
-        trust_radius=float(c.trust_radius),
+        trust_radius=fm.trust_radius,
         fix_u_final=True,
         hard_terminal=terminal == "hard",
         warc=f(1.0 if warc else 0.0),
@@ -313,7 +312,7 @@ class Stages:
 
 def _unit_normals(plant: Plant, p_ref: jax.Array, tangent: jax.Array) -> jax.Array:
     """Push-out normals (J, n, 3) of the spheres at positions p_ref (n, 3), the tie-break of
-    `jaxscp.scp.tie_break_normal` where a position sits on a centre."""
+    `jaxscp.obstacles.tie_break_normal` where a position sits on a centre."""
     d = plant.tie_break
     tn = jnp.linalg.norm(tangent)
     t = tangent / jnp.where(tn > 0, tn, 1.0)

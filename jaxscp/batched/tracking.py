@@ -37,7 +37,9 @@ from jaxscp.batched.qp import (
     unpack,
 )
 from jaxscp.config import Scenario, ScpConfig
+from jaxscp.scp import Segment
 from jaxscp.simulate import SubstepMaps, propagate_interval, saturate
+from jaxscp.subproblem import form, lower
 from jaxscp.trajectory import Trajectory
 
 
@@ -78,12 +80,31 @@ def tracking_problems(
     if not margin >= 0:
         raise ValueError(f"margin: must be >= 0, got {margin}")
     x, u = np.asarray(nominal.x, dtype=float), np.asarray(nominal.u, dtype=float)
+    t = np.asarray(nominal.t, dtype=float)
+    forms = {H: form(scenario, config, H) for H in sorted({min(horizon, N - k) for k in range(N)})}
     layouts = []
     for k in range(N):
         H = min(horizon, N - k)
-        ref = (x[k : k + H + 1], u[k : k + H + 1])
-        layouts.append(node_layout(scenario, config, *ref, horizon, margin, settings))
-    return stack_layouts(scenario, config, layouts, settings)
+        ref = Trajectory(x=x[k : k + H + 1], u=u[k : k + H + 1], t=t[k : k + H + 1])
+        data = lower(forms[H], scenario, config, tracking_segment(ref, margin), ref)
+        layouts.append(node_layout(data, horizon, settings))
+    return stack_layouts(layouts, settings)
+
+
+def tracking_segment(reference: Trajectory, margin: float) -> Segment:
+    """The segment of `TrackingScp`'s subproblem about `reference`: towards its last state
+    (soft terminal), the first force fixed, radii grown by `margin`. Its x_init and u_init
+    are the reference's; the batched solver takes the sample's from theta."""
+    x, u = np.asarray(reference.x), np.asarray(reference.u)
+    return Segment(
+        x_init=x[0],
+        x_final=x[-1],
+        n_intervals=len(x) - 1,
+        t0=float(reference.t[0]),
+        radius_margin=margin,
+        terminal="soft",
+        u_init=u[0],
+    )
 
 
 def _node(
