@@ -16,10 +16,12 @@ from jaxscp.batched import receding as br
 from jaxscp.closed_loop import fly
 from jaxscp.metrics import flight_metrics
 from jaxscp.montecarlo.tracking import expand_wind
-from jaxscp.scp import HalfSpace, ScpEngine
+from jaxscp.scp import HalfSpace, ScpEngine, Segment
 from jaxscp.simulate import substep_maps
 from jaxscp.strategies.replanning import RecedingScp
 from jaxscp.study import nominal_segment
+from jaxscp.subproblem import form, lower
+from jaxscp.trajectory import Trajectory
 from jaxscp.wind import WindSpec, sample_wind
 
 S = 5
@@ -83,6 +85,47 @@ def test_block_tridiagonal_factorisation_solves_the_dense_system(rng):
     L, Wt = br.block_factor(jnp.asarray(D), jnp.asarray(E))
     x = np.asarray(br.block_solve(L, Wt, jnp.asarray(b)))
     np.testing.assert_allclose(x.ravel(), np.linalg.solve(M, b.ravel()), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("R", [6, 3])
+def test_stage_obstacle_rows_are_the_lowered_ones(small, rng, R):
+    """The stage form's obstacle rows (its own JAX linearisation) against the rows
+    `jaxscp.subproblem.lower` gives the cvxpy engine for the same remaining segment: nodes 1..R
+    and the inner points of intervals 0..R-1, with a WARC offset and an observed state off the
+    plan."""
+    scenario, scp, nominal = small
+    plant = br.make_plant(scenario, scp, br.RecedingSettings(), warc=True)
+    ref = np.column_stack([nominal.x, nominal.u]) + 0.1 * rng.normal(size=(7, 9))
+    x_obs = np.asarray(scenario.x_init, float) + 0.2
+    z_off = np.full(6, 0.01)
+    st = br.build_stages(plant, jnp.asarray(ref), R, jnp.asarray(x_obs), jnp.asarray(z_off))
+    segment = Segment(
+        x_init=x_obs,
+        x_final=np.asarray(scenario.x_final, float),
+        n_intervals=R,
+        z_offset=np.tile(z_off, (R, 1)),
+        u_init=ref[0, 6:],
+        u_final=np.asarray(scenario.u_final, float),
+        terminal="exact",
+    )
+    reference = Trajectory(x=ref[: R + 1, :6], u=ref[: R + 1, 6:], t=np.arange(R + 1.0))
+    data = lower(form(scenario, scp, R), scenario, scp, segment, reference)
+    a, b, m = data.obstacles.a, data.obstacles.b, data.form.inner
+    P = len(data.form.taus)
+    obs0, obs1, obs_b = (np.asarray(v) for v in (st.obs0, st.obs1, st.obs_b))
+    for j in range(len(scenario.obstacles)):
+        node = j * (1 + P)
+        for i in range(1, R + 1):
+            np.testing.assert_allclose(obs0[i, node], np.r_[a[j, i], np.zeros(6)], atol=1e-12)
+            np.testing.assert_allclose(obs_b[i, node], b[j, i], atol=1e-12)
+        for p in range(P):
+            for i in range(R):
+                r, row = R + 1 + p * R + i, node + 1 + p
+                g0 = np.r_[a[j, r] @ m.A[p, :3], a[j, r] @ m.B_minus[p, :3]]
+                np.testing.assert_allclose(obs0[i, row], g0, atol=1e-12)
+                np.testing.assert_allclose(obs1[i, row], a[j, r] @ m.B_plus[p, :3], atol=1e-12)
+                lowered_b = b[j, r] - a[j, r] @ data.offsets[r]
+                np.testing.assert_allclose(obs_b[i, row], lowered_b, atol=1e-12)
 
 
 @pytest.mark.parametrize("R", [6, 3, 1])
