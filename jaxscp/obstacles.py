@@ -239,17 +239,19 @@ Obstacle = Sphere | Cylinder
 SHAPES: dict[str, type] = {"sphere": Sphere, "cylinder": Cylinder}  # `shape` key -> class
 
 
-def tie_break_normal(direction: tuple[float, float, float], tangent: np.ndarray) -> np.ndarray:
-    """Unit push-out direction used where a reference point sits exactly on a sphere's centre:
-    `direction` with its component along the path tangent removed."""
-    d = np.asarray(direction, dtype=float)
-    t = np.asarray(tangent, dtype=float)
-    if np.linalg.norm(t) > 0:
-        t = t / np.linalg.norm(t)
-        d = d - (d @ t) * t
-    if np.linalg.norm(d) < 1e-12:
-        d = np.cross(t, [0.0, 0.0, 1.0]) if abs(t[2]) < 0.9 else np.cross(t, [1.0, 0.0, 0.0])
-    return d / np.linalg.norm(d)
+def tie_break_normal(direction: Any, tangent: Any, xp: ModuleType = np) -> Any:
+    """Unit push-out direction (3,) used where a reference point sits exactly on a sphere's
+    centre: `direction` (3,) with its component along the path `tangent` (3,) removed (a unit
+    vector orthogonal to the tangent if nothing is left)."""
+    d, t = xp.asarray(direction, dtype=float), xp.asarray(tangent, dtype=float)
+    tn = xp.linalg.norm(t)
+    t = t / xp.where(tn > 0, tn, 1.0)
+    d = xp.where(tn > 0, d - (d @ t) * t, d)
+    alt = xp.where(
+        xp.abs(t[2]) < 0.9, xp.cross(t, xp.asarray([0.0, 0.0, 1.0])), xp.cross(t, xp.eye(3)[0])
+    )
+    d = xp.where(xp.linalg.norm(d) < 1e-12, alt, d)
+    return d / xp.linalg.norm(d)
 
 
 def horizontal_tie_break(direction: tuple[float, float, float], tangent: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ import pytest
 from jaxscp.config import ConfigError, preset, scenario_from_mapping, to_mapping
 from jaxscp.dynamics import dense_states
 from jaxscp.metrics import plan_metrics
-from jaxscp.obstacles import Cylinder, Sphere, support_clearance
+from jaxscp.obstacles import Cylinder, Sphere, support_clearance, tie_break_normal
 from jaxscp.planning import plan
 
 PILLAR = Cylinder(center=(1.0, 2.0), radius=0.5, z_min=0.0, z_max=3.0)
@@ -439,6 +439,24 @@ def test_obstacle_rows_of_spheres_are_the_tangent_planes(paper):
     with pytest.raises(ConfigError, match="barrier.*spheres only") as err:
         obstacle_rows(pillars, ScpConfig(obstacle_linearization="barrier"), p, 0.0, tangent)
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("direction", "tangent", "expected"),
+    [
+        ((1.0, 1.0, 0.0), (3.0, 0.0, 0.0), (0.0, 1.0, 0.0)),  # its part along the path removed
+        ((0.0, 2.0, 0.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0)),  # no path: the direction itself
+        ((2.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0)),  # along the path: t x e_z
+        ((0.0, 0.0, 1.0), (0.0, 0.0, -2.0), (0.0, -1.0, 0.0)),  # vertical path: t x e_x
+    ],
+)
+def test_tie_break_normal_in_numpy_and_jax(direction, tangent, expected):
+    """The unit push-out direction, by hand, the same in numpy (the cvxpy and ADMM rows) and
+    traced JAX (the batched receding solver)."""
+    host = tie_break_normal(direction, np.asarray(tangent))
+    traced = jax.jit(lambda d, t: tie_break_normal(d, t, jnp))(jnp.asarray(direction), tangent)
+    np.testing.assert_allclose(host, expected, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(traced), host)
 
 
 def test_points_on_a_centre_or_axis_take_the_tie_break(paper):

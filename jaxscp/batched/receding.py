@@ -53,6 +53,7 @@ import numpy as np
 from jaxscp.batched.qp import project_l1_ball
 from jaxscp.config import Scenario, ScpConfig
 from jaxscp.dynamics import NU, NX
+from jaxscp.obstacles import tie_break_normal
 from jaxscp.simulate import SubstepMaps, propagate_interval, saturate
 from jaxscp.subproblem import form
 from jaxscp.trajectory import Trajectory
@@ -313,15 +314,7 @@ class Stages:
 def _unit_normals(plant: Plant, p_ref: jax.Array, tangent: jax.Array) -> jax.Array:
     """Push-out normals (J, n, 3) of the spheres at positions p_ref (n, 3), the tie-break of
     `jaxscp.obstacles.tie_break_normal` where a position sits on a centre."""
-    d = plant.tie_break
-    tn = jnp.linalg.norm(tangent)
-    t = tangent / jnp.where(tn > 0, tn, 1.0)
-    d = jnp.where(tn > 0, d - (d @ t) * t, d)
-    alt = jnp.where(
-        jnp.abs(t[2]) < 0.9, jnp.cross(t, jnp.array([0.0, 0.0, 1.0])), jnp.cross(t, jnp.eye(3)[0])
-    )
-    d = jnp.where(jnp.linalg.norm(d) < 1e-12, alt, d)
-    d = d / jnp.linalg.norm(d)
+    d = tie_break_normal(plant.tie_break, tangent, jnp)
     diff = p_ref[None] - plant.centers[:, None]
     dist = jnp.linalg.norm(diff, axis=-1, keepdims=True)
     degenerate = dist < 1e-9 * plant.radii[:, None, None]
