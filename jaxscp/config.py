@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -286,23 +287,58 @@ AXES = {"x": 0, "y": 1, "z": 2}  # wind axis letters
 W_MAX_LIMIT = 1.0e3  # m/s or m/s^2: far beyond any wind a quadrotor study needs
 
 
-def check_wind_axes(axes: str, field: str = "wind_axes") -> None:
-    """ConfigError naming `field` unless `axes` is a string of distinct letters of 'xyz'."""
-    if (
-        not isinstance(axes, str)
-        or not axes
-        or any(a not in AXES for a in axes)
-        or len(set(axes)) != len(axes)
-    ):
-        raise ConfigError(f"{field}: must be distinct letters of 'xyz', got {axes!r}")
+@dataclass(frozen=True, kw_only=True)
+class WindAxes:
+    """The axes the wind blows along, jaxscp's one description of them: parsed once from a
+    study's letters ("y", "xy"), read as the integer axes the vmapped kernel and the wind
+    sampler take (`indices`) or as the direction basis W the funnel uses (`basis`)."""
+
+    indices: tuple[int, ...] = (0, 1, 2)  # distinct and sorted, of 0 (x), 1 (y), 2 (z)
+
+    def __post_init__(self) -> None:
+        if not self.indices or tuple(sorted(set(self.indices) & {0, 1, 2})) != self.indices:
+            raise ValueError(
+                f"indices: must be distinct sorted axes of (0, 1, 2), got {self.indices}"
+            )
+
+    @classmethod
+    def parse(cls, letters: str, field: str = "wind_axes") -> WindAxes:
+        """The axes of distinct letters of 'xyz' in any order; ConfigError naming `field`."""
+        if (
+            not isinstance(letters, str)
+            or not letters
+            or any(a not in AXES for a in letters)
+            or len(set(letters)) != len(letters)
+        ):
+            raise ConfigError(f"{field}: must be distinct letters of 'xyz', got {letters!r}")
+        return cls(indices=tuple(sorted(AXES[a] for a in letters)))
+
+    @classmethod
+    def of(cls, axes: typing.Iterable[int], field: str = "axes") -> WindAxes:
+        """The axes of integer axes (repeats and order ignored); ValueError naming `field`
+        unless they are a non-empty subset of (0, 1, 2)."""
+        axes = tuple(axes)
+        if not axes or any(a not in (0, 1, 2) for a in axes):
+            raise ValueError(f"{field}: must be a non-empty subset of (0, 1, 2), got {axes}")
+        return cls(indices=tuple(sorted(set(axes))))
+
+    @property
+    def basis(self) -> np.ndarray:
+        """The direction basis W (3, m): the identity's columns of the axes, in x, y, z order."""
+        return np.eye(3)[:, list(self.indices)]
 
 
-def axis_indices(axes: str) -> tuple[int, ...]:
-    """Sorted axis numbers of axis letters: 'yx' -> (0, 1)."""
-    return tuple(sorted(AXES[a] for a in axes))
+def wind_directions(field: str) -> functools.cached_property[WindAxes]:
+    """A config's `directions`: the `WindAxes` its letters field `field` names, parsed once
+    (a ConfigError naming `field` unless they are distinct letters of 'xyz')."""
+
+    def directions(self: Any) -> WindAxes:
+        return WindAxes.parse(getattr(self, field), field)
+
+    return functools.cached_property(directions)
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
+@dataclass(frozen=True, kw_only=True)
 class WindConfig:
     """A study's wind bound, the `[wind]` table: ||w(t)||_2 <= w_max along `axes`; the
     funnel certifies against it and the Monte Carlo samples within it."""
@@ -315,7 +351,9 @@ class WindConfig:
             raise ConfigError(
                 f"w_max: must lie in [0, {W_MAX_LIMIT:g}] (m/s or m/s^2), got {self.w_max}"
             )
-        check_wind_axes(self.axes, "axes")
+        _ = self.directions  # parses and checks `axes`
+
+    directions = wind_directions("axes")
 
 
 def _paper_scenario() -> Scenario:
@@ -376,9 +414,9 @@ __all__ = [
     "AXES",
     "ConfigError",
     "Cylinder",
+    "WindAxes",
     "WindConfig",
-    "axis_indices",
-    "check_wind_axes",
+    "wind_directions",
     "Scenario",
     "ScpConfig",
     "Sphere",

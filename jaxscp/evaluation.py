@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from jaxscp.config import ConfigError, Scenario, WindConfig, axis_indices
+from jaxscp.config import ConfigError, Scenario, WindAxes, WindConfig
 from jaxscp.control import Affine, Controller
 
 if TYPE_CHECKING:
@@ -154,18 +154,19 @@ def fly(
     wind: Any,
     *,
     n_substeps: int = 20,
-    wind_axes: str = "xyz",
+    wind_axes: str | WindAxes = "xyz",
 ) -> RecordedFlight:
     """Fly one controller (a `Controller` or a funnel) through `wind` (N, P, 3): held over P
-    equal parts of every interval (P divides n_substeps), along `wind_axes`; the same kernel
-    as `evaluate`, so its metrics are those `evaluate` gives this wind (clearance at the
-    sub-step ends)."""
+    equal parts of every interval (P divides n_substeps), along `wind_axes` (letters such as
+    "y", or a `WindAxes`); the same kernel as `evaluate`, so its metrics are those `evaluate`
+    gives this wind (clearance at the sub-step ends)."""
     import jax
     import jax.numpy as jnp
 
     from jaxscp.montecarlo import rollout
     from jaxscp.wind import WindSpec
 
+    axes = wind_axes if isinstance(wind_axes, WindAxes) else WindAxes.parse(wind_axes)
     wind = np.asarray(wind, dtype=float)
     N = scenario.n_intervals
     if wind.ndim != 3 or wind.shape[0] != N or wind.shape[2] != 3 or n_substeps % wind.shape[1]:
@@ -180,12 +181,11 @@ def fly(
         x_nom=np.asarray(nominal.x, dtype=float),
         u_nom=np.asarray(nominal.u, dtype=float),
         controllers={"flight": controller},
-        spec=WindSpec(
+        spec=WindSpec.along(
+            axes,
+            scenario,
             w_max=float(np.max(np.linalg.norm(wind, axis=-1))),
-            axes=axis_indices(wind_axes),
-            n_intervals=N,
             n_substeps=n_substeps,
-            dt=scenario.dt,
         ),
         seed=0,
         x64=bool(jax.config.read("jax_enable_x64")),
@@ -307,12 +307,11 @@ def evaluate(
         x_nom=np.asarray(nominal.x, dtype=float),
         u_nom=np.asarray(nominal.u, dtype=float),
         controllers=dict(controllers),
-        spec=WindSpec(
+        spec=WindSpec.along(
+            wind.directions,
+            scenario,
             w_max=wind.w_max,
-            axes=axis_indices(wind.axes),
-            n_intervals=scenario.n_intervals,
             n_substeps=n_substeps,
-            dt=scenario.dt,
             extreme_fraction=extreme_fraction,
         ),
         seed=seed,

@@ -16,8 +16,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from jaxscp.config import AXES as AXES
-from jaxscp.config import check_wind_axes as check_wind_axes
+from jaxscp.config import Scenario, WindAxes
 
 WIND_CLASSES = (
     "constant",  # one vector for the whole flight
@@ -33,8 +32,7 @@ PER_INTERVAL = ("constant", "piecewise_interval")  # classes held over whole int
 
 def check_axes(axes: tuple[int, ...], field: str = "axes") -> None:
     """ValueError naming `field` unless `axes` is a non-empty subset of (0, 1, 2)."""
-    if not axes or any(a not in (0, 1, 2) for a in axes):
-        raise ValueError(f"{field}: must be a non-empty subset of (0, 1, 2), got {axes}")
+    WindAxes.of(axes, field)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -42,7 +40,7 @@ class WindSpec:
     """Static description of the profiles to draw (hashable, a jit static argument)."""
 
     w_max: float  # m/s (drift) or m/s^2 (force)
-    axes: tuple[int, ...] = (0, 1, 2)  # wind axes, e.g. (1,) for y only
+    axes: tuple[int, ...] = (0, 1, 2)  # `WindAxes.indices`, e.g. (1,) for y only
     n_intervals: int
     n_substeps: int
     dt: float  # s
@@ -54,6 +52,26 @@ class WindSpec:
         check_axes(self.axes)
         if not 0 <= self.extreme_fraction <= 1:
             raise ValueError("extreme_fraction: must lie in [0, 1]")
+
+    @classmethod
+    def along(
+        cls,
+        axes: WindAxes,
+        scenario: Scenario,
+        *,
+        w_max: float,
+        n_substeps: int,
+        extreme_fraction: float = 0.5,
+    ) -> WindSpec:
+        """The profiles ||w(t)|| <= w_max along `axes` over the scenario's intervals."""
+        return cls(
+            w_max=w_max,
+            axes=axes.indices,
+            n_intervals=scenario.n_intervals,
+            n_substeps=n_substeps,
+            dt=scenario.dt,
+            extreme_fraction=extreme_fraction,
+        )
 
 
 def _direction(key: jax.Array, spec: WindSpec, shape: tuple[int, ...] = ()) -> jax.Array:

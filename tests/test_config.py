@@ -14,6 +14,8 @@ from jaxscp.config import (
     Scenario,
     ScpConfig,
     Sphere,
+    WindAxes,
+    WindConfig,
     from_mapping,
     preset,
     scenario_from_mapping,
@@ -191,3 +193,60 @@ def test_planar_preset_is_what_the_paper_study_flies(paper):
     assert dataclasses.replace(
         preset("paper_planar"), x_min=preset("paper").x_min, x_max=preset("paper").x_max
     ) == preset("paper")
+
+
+@pytest.mark.parametrize(
+    ("letters", "indices"),
+    [("y", (1,)), ("zx", (0, 2)), ("xz", (0, 2)), ("yzx", (0, 1, 2)), ("x", (0,))],
+)
+def test_wind_axes_parse_letters_in_any_order(letters, indices):
+    axes = WindAxes.parse(letters)
+    assert axes == WindAxes(indices=indices) == WindAxes.of(reversed(indices))
+    W = axes.basis
+    # orthonormal columns, each the unit vector of its axis, in x, y, z order
+    np.testing.assert_array_equal(W.T @ W, np.eye(len(indices)))
+    for col, axis in enumerate(indices):
+        assert W[axis, col] == 1.0 and np.sum(np.abs(W[:, col])) == 1.0
+    assert np.sum(W, axis=1).tolist() == [float(a in indices) for a in range(3)]
+
+
+@pytest.mark.parametrize("letters", ["", "yy", "xw", "Y", 1, ["y"]])
+def test_bad_wind_letters_name_the_field(letters):
+    with pytest.raises(ConfigError, match="^montecarlo.wind_axes: must be distinct letters"):
+        WindAxes.parse(letters, "montecarlo.wind_axes")
+    with pytest.raises(ConfigError, match="^axes: must be distinct letters"):
+        WindConfig(w_max=1.0, axes=letters)
+
+
+def test_wind_axes_need_distinct_sorted_axes():
+    assert WindAxes.of((2, 0, 2)) == WindAxes(indices=(0, 2))
+    for bad in [(), (3,), (-1, 1)]:
+        with pytest.raises(ValueError, match="wind_axes: must be a non-empty subset"):
+            WindAxes.of(bad, "wind_axes")
+    for bad in [(), (1, 0), (1, 1), (0, 3)]:
+        with pytest.raises(ValueError, match="indices: must be distinct sorted"):
+            WindAxes(indices=bad)
+
+
+def test_every_section_reads_the_one_wind_description():
+    """The [wind] table's letters reach the funnel's basis, the Monte Carlo's sampler and
+    the rare-events section as the same axes (x and z here)."""
+    from jaxscp.funnel.synthesis import wind_basis
+
+    study = study_from_mapping(
+        {
+            "name": "x",
+            "scenario": {"preset": "paper"},
+            "wind": {"w_max": 0.5, "axes": "zx"},
+            "funnel": {},
+            "montecarlo": {"strategies": ["lqr"], "samples": 10},
+            "rare_events": {"wind_axes": "xz"},
+        }
+    )
+    xz = WindAxes(indices=(0, 2))
+    assert study.wind.directions == xz
+    assert {k: c.directions for k, c in study.sections.items()} == dict.fromkeys(study.sections, xz)
+    mc = study.sections["montecarlo"]
+    assert mc.axes == (0, 2) and mc.wind_spec(study.scenario).axes == (0, 2)
+    np.testing.assert_array_equal(wind_basis(study.sections["funnel"]), [[1, 0], [0, 0], [0, 1]])
+    assert study.to_mapping()["wind"] == {"w_max": 0.5, "axes": "zx"}  # the letters as written

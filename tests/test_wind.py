@@ -3,7 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxscp.wind import PER_INTERVAL, WIND_CLASSES, WindSpec, sample_wind
+from jaxscp.config import WindAxes, preset
+from jaxscp.wind import PER_INTERVAL, WIND_CLASSES, WindSpec, check_axes, sample_wind
 
 N, S = 20, 10
 
@@ -76,3 +77,26 @@ def test_float32_and_bad_input():
         spec(w_max=-1.0)
     with pytest.raises(ValueError, match="w_max"):
         spec(w_max=float("nan"))
+
+
+def test_spec_along_a_study_wind_axes():
+    """`WindSpec.along` takes the scenario's grid and the axes' integer form; its profiles
+    blow along those axes alone."""
+    sc = preset("paper")
+    sp = WindSpec.along(WindAxes.parse("zx"), sc, w_max=0.7, n_substeps=4, extreme_fraction=1.0)
+    assert sp == WindSpec(
+        w_max=0.7, axes=(0, 2), n_intervals=20, n_substeps=4, dt=0.4, extreme_fraction=1.0
+    )
+    w = np.asarray(sample_wind(jax.random.key(1), jnp.arange(50), "telegraph", sp))
+    assert np.all(w[..., 1] == 0.0) and np.all(np.abs(w[..., [0, 2]]).max(axis=(1, 2)) > 0)
+    # every sample on the bound (extreme_fraction = 1): telegraph holds |w| = w_max
+    np.testing.assert_allclose(np.linalg.norm(w, axis=-1), 0.7, rtol=1e-12)
+
+
+def test_integer_axes_are_checked_with_the_field_named():
+    check_axes((2, 0))
+    for bad in [(), (3,), (0, -1)]:
+        with pytest.raises(ValueError, match="wind_axes: must be a non-empty subset"):
+            check_axes(bad, "wind_axes")
+        with pytest.raises(ValueError, match="axes: must be a non-empty subset"):
+            spec(axes=bad)

@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 import scipy.special
 
-from jaxscp.config import ConfigError, Scenario, axis_indices, check_wind_axes
+from jaxscp.config import ConfigError, Scenario, wind_directions
 from jaxscp.dynamics import foh_map, intra_interval_maps, zoh_map
 from jaxscp.executor import cpu_count
 from jaxscp.funnel.certificate import Certificate, certify
@@ -64,7 +64,7 @@ class FunnelConfig:
     def __post_init__(self) -> None:
         if not self.w_max > 0:
             raise ConfigError(f"w_max: must be > 0, got {self.w_max}")
-        check_wind_axes(self.wind_axes)
+        _ = self.directions  # parses and checks `wind_axes`
         if not 0 < self.alpha < 1:
             raise ConfigError(f"alpha: must lie in (0, 1), got {self.alpha}")
         if self.lambda_grid < 1:
@@ -84,6 +84,8 @@ class FunnelConfig:
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0")
 
+    directions = wind_directions("wind_axes")
+
     def lambdas(self) -> np.ndarray:
         """The line-search grid, strictly inside (0, alpha)."""
         return self.alpha * np.arange(1, self.lambda_grid + 1) / (self.lambda_grid + 1)
@@ -91,7 +93,7 @@ class FunnelConfig:
 
 def wind_basis(cfg: FunnelConfig) -> np.ndarray:
     """Wind axes W (3, m): the identity's columns of cfg.wind_axes, in x, y, z order."""
-    return np.eye(3)[:, list(axis_indices(cfg.wind_axes))]
+    return cfg.directions.basis
 
 
 def disturbance_channels(

@@ -43,7 +43,7 @@ import numpy as np
 import pandas as pd
 
 from jaxscp import registry
-from jaxscp.config import ConfigError, Scenario, axis_indices, check_wind_axes
+from jaxscp.config import ConfigError, Scenario, wind_directions
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import importance, rollout, stats, stream
 from jaxscp.montecarlo.section import certificate_covers, named_key
@@ -182,7 +182,7 @@ class RareEventsConfig:
         if not self.wind_classes:
             raise ConfigError("rare_events.wind_classes: must name at least one class")
         _check_classes(self.wind_classes, "rare_events.wind_classes")
-        check_wind_axes(self.wind_axes)
+        _ = self.directions  # parses and checks `wind_axes`
         if not 0 <= self.extreme_fraction <= 1:
             raise ConfigError("rare_events.extreme_fraction: must lie in [0, 1]")
         if not (0 <= self.w_max < math.inf):
@@ -190,15 +190,7 @@ class RareEventsConfig:
         if not (0 <= self.nominal_margin < math.inf):
             raise ConfigError("rare_events.nominal_margin: must be finite and >= 0")
 
-    def wind_spec(self, scenario: Scenario) -> WindSpec:
-        return WindSpec(
-            w_max=self.w_max,
-            axes=axis_indices(self.wind_axes),
-            n_intervals=scenario.n_intervals,
-            n_substeps=self.n_substeps,
-            dt=scenario.dt,
-            extreme_fraction=self.extreme_fraction,
-        )
+    directions = wind_directions("wind_axes")
 
 
 CONFIG = RareEventsConfig
@@ -427,9 +419,14 @@ def run(ctx, cfg: RareEventsConfig) -> dict[str, Any]:
     """Write validation.csv and summary.csv (and is_only.csv with a funnel); return manifest
     entries."""
     scenario = ctx.study.scenario
-    axes = axis_indices(cfg.wind_axes)
-    plant = rollout.make_plant(scenario, cfg.n_substeps, axes)
-    spec = cfg.wind_spec(scenario)
+    plant = rollout.make_plant(scenario, cfg.n_substeps, cfg.directions.indices)
+    spec = WindSpec.along(
+        cfg.directions,
+        scenario,
+        w_max=cfg.w_max,
+        n_substeps=cfg.n_substeps,
+        extreme_fraction=cfg.extreme_fraction,
+    )
     x_nom, u_nom = _margin_nominal(ctx, cfg)
     clear_nom = float(
         np.min(np.linalg.norm(x_nom[:, None, :3] - scenario.centers, axis=-1) - scenario.radii)

@@ -49,7 +49,7 @@ import numpy as np
 import pandas as pd
 
 from jaxscp import registry
-from jaxscp.config import W_MAX_LIMIT, ConfigError, Scenario, axis_indices, check_wind_axes
+from jaxscp.config import W_MAX_LIMIT, ConfigError, Scenario, wind_directions
 from jaxscp.executor import check_address, open_executor
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import adversarial, compare, figures, receding, rollout, stats, tracking
@@ -153,7 +153,7 @@ class MonteCarloConfig:
                 )
         if len(set(self.wind_classes)) != len(self.wind_classes):
             raise ConfigError("wind_classes: names must be unique")
-        check_wind_axes(self.wind_axes)
+        _ = self.directions  # parses and checks `wind_axes`
         for name in ("extreme_fraction", "boundary_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"{name}: must lie in [0, 1]")
@@ -181,9 +181,12 @@ class MonteCarloConfig:
     def _flown_as(self, how: registry.MonteCarloPath) -> tuple[str, ...]:
         return tuple(s for s in self.strategies if registry.STRATEGIES[s].montecarlo == how)
 
+    directions = wind_directions("wind_axes")
+
     @property
     def axes(self) -> tuple[int, ...]:
-        return axis_indices(self.wind_axes)
+        """The wind axes as the integer axes of the kernel."""
+        return self.directions.indices
 
     @property
     def array_dtype(self) -> Any:
@@ -191,12 +194,12 @@ class MonteCarloConfig:
         return jnp.float64 if self.dtype == "float64" else jnp.float32
 
     def wind_spec(self, scenario: Scenario) -> WindSpec:
-        return WindSpec(
+        """The sampled profiles: the study's wind over the scenario's intervals."""
+        return WindSpec.along(
+            self.directions,
+            scenario,
             w_max=self.w_max,
-            axes=self.axes,
-            n_intervals=scenario.n_intervals,
             n_substeps=self.n_substeps,
-            dt=scenario.dt,
             extreme_fraction=self.extreme_fraction,
         )
 
