@@ -10,10 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxscp as js
 from jaxscp.dynamics import foh_map
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import exact, rollout
-from jaxscp.study import load_study
+from jaxscp.scp import ScpEngine
+from jaxscp.study import load_study, nominal_segment
 from jaxscp.wind import WindSpec, sample_wind
 
 S = 20  # the studies' sub-steps per interval
@@ -47,7 +49,8 @@ def dense_check(sc, x_nom, u_nom, gains, wind, eta0, centers, radii, points=DENS
     tmax = np.inf if sc.thrust_max is None else sc.thrust_max
     centers, radii = np.asarray(centers, float), np.asarray(radii, float)
     inv_mass, g = 1.0 / sc.mass, np.asarray(sc.gravity, float)
-    force = step.E[3:].any()
+    rate = sc.drag / sc.mass  # drag: v' = u / m + g + rate (w - v)
+    drift, force = sc.wind_channel == "drift", sc.wind_channel == "force"
 
     def saturate(u):
         u = np.clip(u, lo, hi)
@@ -75,11 +78,13 @@ def dense_check(sc, x_nom, u_nom, gains, wind, eta0, centers, radii, points=DENS
             x_next = x @ step.A.T + ua @ step.B_minus.T + ub @ step.B_plus.T + step.z
             x_next = x_next + w @ step.E.T
             a = np.maximum(*(np.linalg.norm(u * inv_mass + g, axis=-1) for u in (ua, ub)))
-            a = a + (np.linalg.norm(w, axis=-1) if force else 0.0)
-            v = np.maximum(*(np.linalg.norm(y[:, 3:], axis=-1) for y in (x, x_next)))
-            # |v'| <= a inside the sub-step; the drift wind adds to p'
-            speed[:, k, j] = v + a * h / 2.0 + (0.0 if force else np.linalg.norm(w, axis=-1))
-            accel[:, k, j] = a
+            a = a + np.linalg.norm(w, axis=-1) * (1.0 if force else rate)
+            v_start, v_end = (np.linalg.norm(y[:, 3:], axis=-1) for y in (x, x_next))
+            # |v'| <= a + rate |v| inside the sub-step: |v(t)| <= |v_start| + a t and
+            # <= e^{rate (h - t)} (|v_end| + a (h - t)); the drift wind adds to p'
+            v = np.maximum(v_start + a * h / 2.0, np.exp(rate * h / 2.0) * (v_end + a * h / 2.0))
+            speed[:, k, j] = v + (np.linalg.norm(w, axis=-1) if drift else 0.0)
+            accel[:, k, j] = a + rate * v
             for name, value in (("x", x), ("ua", ua), ("ub", ub), ("w", w)):
                 subs[name][:, k, j] = value
             ends[:, k, j] = distances(x_next[:, :3])
@@ -384,3 +389,119 @@ def test_progress_says_compiling_before_the_first_chunk(setup, capsys):
         err = capsys.readouterr().err
         assert ("bar (compiling)" in err) is expect, err
         assert "bar" in err
+
+
+# ----------------------------------------------------------------------------- drag
+
+
+@pytest.fixture(scope="module")
+def drag_setup():
+    """The drag study's scenario (c = 0.5 kg/s, a 1 kg vehicle) and its own nominal, planned
+    with the drag: flights through y-wind of 2 m/s both miss and hit the spheres."""
+    study = load_study(Path(__file__).parent.parent / "studies" / "paper_drag.toml")
+    sc = study.scenario
+    nom = ScpEngine(sc, study.scp).solve(nominal_segment(sc))
+    assert nom.converged, nom.message
+    K = tracking_gains(sc, study.lqr)
+    src = rollout.PolicySource(scenario=sc, lqr_gains=K)
+    return dict(
+        scenario=sc,
+        K=K,
+        nominal=nom.trajectory,
+        plant=rollout.make_plant(sc, S, (1,)),
+        ref=rollout.reference(sc, nom.trajectory.x, nom.trajectory.u),
+        policies={name: rollout.POLICIES[name](src, jnp.float64) for name in ("open_loop", "lqr")},
+    )
+
+
+@pytest.mark.parametrize(
+    "strategy,wind_class", [("lqr", "piecewise_substep"), ("open_loop", "sinusoid")]
+)
+def test_drag_exact_clearance_matches_the_dense_check(drag_setup, strategy, wind_class):
+    """Under drag (exponential terms in the path, no cubic form): exactness "all" and
+    "verdicts" against the dense check of the Van Loan maps, and the kernel's certified lower
+    bound never above the dense minimum."""
+    sc, plant, ref, nom = (drag_setup[k] for k in ("scenario", "plant", "ref", "nominal"))
+    policy = drag_setup["policies"][strategy]
+    n = 128
+    wind = _winds(sc, wind_class, n, 12, w_max=2.0)
+    eta0 = 0.05 * jax.random.normal(jax.random.key(13), (n, 6)).at[:, [2, 5]].set(0.0)
+    gains = _gains(strategy, drag_setup["K"])
+    dense, resolution = dense_check(sc, nom.x, nom.u, gains, wind, eta0, sc.centers, sc.radii)
+    assert np.quantile(resolution, 0.98) < 1e-6
+    assert 0 < np.sum(dense < 0) < n  # some flights collide, some do not
+    every = _evaluate(plant, ref, policy, wind, eta0, "all")
+    gap = dense - every["min_clearance_path"]
+    assert gap.min() >= -1e-10 and np.all(gap <= resolution + 1e-10), (gap.min(), gap.max())
+    np.testing.assert_array_equal(every["collided"], dense < 0)
+    verdicts = _evaluate(plant, ref, policy, wind, eta0, "verdicts")
+    np.testing.assert_array_equal(verdicts["collided"], dense < 0)
+    below = dense.min() - verdicts["min_clearance_path"].min()
+    assert -1e-10 <= below <= resolution[np.argmin(every["min_clearance_path"])] + 1e-10
+    _, lower = rollout.fly_batch_bounded(plant, ref, policy, wind, eta0)
+    sampled = np.asarray(rollout.fly_batch(plant, ref, policy, wind, eta0).min_clearance_path)
+    assert np.all(np.asarray(lower) <= dense + 1e-10)  # the bound is a lower bound
+    assert np.median(sampled - np.asarray(lower)) < 5e-3  # and a useful one: mostly mm
+
+
+def test_drag_collision_between_substep_ends_is_caught(drag_setup):
+    """Under drag, a sphere that the path enters only between sub-step ends: sampled clear,
+    dense and exact verdicts colliding."""
+    sc, plant, nom = drag_setup["scenario"], drag_setup["plant"], drag_setup["nominal"]
+    ref, policy, wind, dip = _grazing_case(drag_setup)
+    assert dip > 1e-4
+    eta0 = jnp.zeros((1, 6))
+    old = rollout.fly_batch(plant, ref, policy, wind, eta0)
+    assert not bool(old.collided[0]) and float(old.min_clearance_path[0]) > 0
+    zero_gains = np.zeros_like(drag_setup["K"])
+    dense, resolution = dense_check(
+        sc, nom.x, nom.u, zero_gains, wind, eta0, ref.centers, ref.radii
+    )
+    assert dense[0] < -resolution[0]
+    for exactness in ("verdicts", "all"):
+        new = _evaluate(plant, ref, policy, wind, eta0, exactness)
+        assert bool(new["collided"][0]), exactness
+        assert new["min_clearance_path"][0] == pytest.approx(dense[0], abs=1e-6)
+
+
+def test_weak_drag_tends_to_the_calm_cubic_path(drag_setup):
+    """c = 1e-9 kg/s: the wind (2 m/s) barely enters, so each open-loop flight's exact damped
+    clearance lies within the perturbation bound a (|w| + |v|) T^2 / 2 of the calm flight's
+    exact cubic clearance (the drift channel, no wind). The damped path's phi functions are
+    read off their series here: their closed forms lose everything to cancellation."""
+    sc, nom = drag_setup["scenario"], drag_setup["nominal"]
+    weak = dataclasses.replace(sc, drag=1e-9)
+    calm = dataclasses.replace(sc, wind_channel="drift", drag=0.0)
+    ref = rollout.reference(sc, nom.x, nom.u)
+    src = rollout.PolicySource(scenario=sc, lqr_gains=drag_setup["K"])
+    policy = rollout.POLICIES["open_loop"](src, jnp.float64)
+    n = 16
+    wind = _winds(sc, "piecewise_substep", n, 14, w_max=2.0)
+    eta0 = jnp.zeros((n, 6))
+    plant = rollout.make_plant(weak, S, (1,))
+    assert plant.vv != 1.0  # the drag path
+    got = rollout.exact_path_clearance(plant, ref, policy, wind, eta0)
+    base = rollout.exact_path_clearance(
+        rollout.make_plant(calm, S, (1,)), ref, policy, jnp.zeros_like(wind[:1]), eta0[:1]
+    )
+    speed = np.max(np.linalg.norm(np.asarray(nom.x)[:, 3:], axis=1)) + 1.0
+    T = sc.dt * sc.n_intervals
+    bound = 1e-9 / sc.mass * (2.0 + speed) * T**2 / 2.0  # ~2e-7 m
+    assert np.all(np.abs(got - base[0]) <= bound) and np.ptp(got) > 0
+    _, lower = rollout.fly_batch_bounded(plant, ref, policy, wind, eta0)
+    assert np.all(np.asarray(lower) <= got + 1e-10)
+
+
+def test_damped_form_needs_a_damped_point_mass(drag_setup):
+    plant = drag_setup["plant"]
+    assert exact.damped_form(plant)["rate"] == pytest.approx(0.5, rel=1e-12)
+    with pytest.raises(ValueError, match="linear drag"):
+        exact.damped_form(dataclasses.replace(plant, pw=plant.pw * 1.01))
+    with pytest.raises(js.ConfigError, match="drag"):
+        rollout.fly_exact(
+            plant,
+            drag_setup["ref"],
+            drag_setup["policies"]["lqr"],
+            jnp.zeros((20, 1, 3)),
+            jnp.zeros(6),
+        )

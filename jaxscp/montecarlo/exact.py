@@ -27,6 +27,12 @@ Three layers, from cheap to exact:
   sub-step), every sub-step whose lower bound lies below the best value by the real roots of
   D' from its companion matrix, polished by Newton (numpy, `exact_clearance`).
 
+Under the drag channel (v' = u / m + g + a (w - v), a = c / m) the path within a sub-step has
+exponential terms, no cubic form: `sampled_bound` takes the speed and acceleration bounds of
+the damped path (`damped_form`), nothing is refined inside the kernel, and `reexamine` bounds
+every sub-step of the exact damped solution (`damped_state`) by branch and bound
+(`damped_clearance`), as it does the cylinders' on the cubic path.
+
 `rollout.evaluate` combines them; see its `exactness` for what is exact for which flight.
 """
 
@@ -41,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxscp.obstacles import Cylinder
+from jaxscp.obstacles import Cylinder, Sphere
 
 if TYPE_CHECKING:  # the rollout module imports this one
     from jaxscp.montecarlo.rollout import Plant, Reference
@@ -196,11 +202,18 @@ def sampled_bound(
 ) -> jax.Array:
     """A certified lower bound of a flight's continuous path clearance from its sampled minimum
     squared distance per sphere, its largest force (N), its path speed bound (m/s) and its
-    largest |w| (force wind): |p''| <= |u|max / m + |g| + |w| (force)."""
-    form = polynomial_form(plant)
-    h = form["h"]
-    gravity = math.sqrt(sum((zv / h) ** 2 for zv in plant.zv))
-    accel = form["inv_mass"] * max_thrust + gravity + (wind_max if form["wind2"] else 0.0)
+    largest |w| (force wind, drag): |p''| <= |u|max / m + |g| + |w| (force), and under drag
+    (rate a = c / m) |p''| <= |u|max / m + |g| + a (|w| + V)."""
+    if plant.vv != 1.0:  # drag: |p''| = |u / m + g + a w - a v| <= ... + a (|w| + V)
+        form = damped_form(plant)
+        h, rate = form["h"], form["rate"]
+        gravity = math.sqrt(sum(g**2 for g in form["gravity"]))
+        accel = form["inv_mass"] * max_thrust + gravity + rate * (wind_max + path_speed)
+    else:
+        form = polynomial_form(plant)
+        h = form["h"]
+        gravity = math.sqrt(sum((zv / h) ** 2 for zv in plant.zv))
+        accel = form["inv_mass"] * max_thrust + gravity + (wind_max if form["wind2"] else 0.0)
     bounds = [
         far_bound(jnp.sqrt(d2) - r, r, path_speed, accel, h) for d2, r in zip(path_d2, ref.radii)
     ]
@@ -348,6 +361,119 @@ def refine_flight(
     return upper, jax.lax.stop_gradient(jnp.minimum(lower, upper))
 
 
+# ----------------------------------------------------------------------------- drag
+
+SERIES_TERMS = 24  # of the phi functions' series for a h <= 1: the next term is below 1e-24
+
+
+def damped_form(plant: Plant) -> dict[str, Any]:
+    """The drag channel's sub-step (v' = u / m + g + a w - a v, rate a = c / m) from the plant's
+    map: its length h (s), rate a (1/s), 1 / m and g, checked against the closed form."""
+    h = plant.dt / plant.n_substeps
+    rate = plant.vw / plant.pv  # (1 - e^{-a h}) / ((1 - e^{-a h}) / a), precise as a -> 0
+    g1, g2, _ = (float(g) for g in phis(np.asarray(rate * h)))
+    inv_mass = (plant.vm + plant.vp) / plant.pv
+    gravity = tuple(z / plant.pv for z in plant.zv)
+    form = dict(h=h, rate=rate, inv_mass=inv_mass, gravity=gravity)
+    checks = (
+        (plant.vv, math.exp(-rate * h)),  # v kept
+        (plant.pv, h * g1),  # p from v
+        (plant.vw, rate * h * g1),  # v from w
+        (plant.pw, rate * h * h * g2),  # p from w
+        (plant.pm + plant.pp, inv_mass * h * h * g2),  # p from a held force
+    )
+    for got, want in checks:
+        if not math.isclose(got, want, rel_tol=1e-9, abs_tol=1e-300):
+            raise ValueError("the sub-step map is not that of a point mass under linear drag")
+    return form
+
+
+def phis(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """g_k(x) = sum_n (-x)^n / (n + k)! for k = 1, 2, 3 (x >= 0): with t g_1(a t), t^2 g_2,
+    t^3 g_3 the integrals of exp(-a t) once, twice and three times; by their series for x <= 1
+    (no cancellation as a -> 0), in closed form above."""
+    x = np.asarray(x, dtype=float)
+    small = np.minimum(x, 1.0)
+    out = []
+    for k in (1, 2, 3):
+        term = np.full_like(small, 1.0 / math.factorial(k))
+        total = term
+        for n in range(1, SERIES_TERMS):
+            term = term * (-small) / (n + k)
+            total = total + term
+        out.append(total)
+    big = np.maximum(x, 1.0)
+    em = np.expm1(-big)
+    closed = (-em / big, (big + em) / big**2, (big * big / 2.0 - big - em) / big**3)
+    return tuple(np.where(x <= 1.0, o, c) for o, c in zip(out, closed))
+
+
+def damped_segments(
+    plant: Plant,
+    start: np.ndarray,
+    states: np.ndarray,
+    u_start: np.ndarray,
+    u_end: np.ndarray,
+    wind: np.ndarray,
+) -> dict[str, Any]:
+    """Every sub-step of recorded flights under drag (starts (n, 6), sub-step end states
+    (n, N, S, 6), ramps (n, N, 3), winds (n, N, P, 3)) as rows (n N S, 3): its start p0, v0 and
+    its forcing f(t) = f0 + f1 t = u(t) / m + g + a w; with the rate a and the length h."""
+    form = damped_form(plant)
+    n, N, S, _ = states.shape
+    nodes = np.concatenate([start[:, None], states[:, :-1, -1]], axis=1)  # (n, N, 6)
+    begin = np.concatenate([nodes[:, :, None], states[:, :, :-1]], axis=2)  # (n, N, S, 6)
+    frac = np.arange(S + 1) / S
+    ramp = u_start[:, :, None] + (u_end - u_start)[:, :, None] * frac[:, None]  # (n, N, S+1, 3)
+    w = np.repeat(wind, S // wind.shape[2], axis=2)  # (n, N, S, 3)
+    mask = np.zeros(3)
+    mask[list(plant.wind_axes)] = 1.0
+    a, h, inv_mass = form["rate"], form["h"], form["inv_mass"]
+    f0 = inv_mass * ramp[:, :, :-1] + np.asarray(form["gravity"]) + a * w * mask
+    f1 = inv_mass * (ramp[:, :, 1:] - ramp[:, :, :-1]) / h
+
+    def rows(x):
+        return x.reshape(-1, 3)
+
+    return dict(
+        p0=rows(begin[..., :3]), v0=rows(begin[..., 3:]), f0=rows(f0), f1=rows(f1), rate=a, h=h
+    )
+
+
+def damped_state(seg: dict[str, Any], idx: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Position, velocity and acceleration (m, 3) at times t (m,) (s) into sub-steps idx (m,)
+    of `damped_segments`: the exact solution of v' = f0 + f1 t - a v."""
+    a = seg["rate"]
+    p0, v0, f0, f1 = (seg[k][idx] for k in ("p0", "v0", "f0", "f1"))
+    g1, g2, g3 = (g[:, None] for g in phis(a * t))
+    t = t[:, None]
+    decay = np.exp(-a * t)
+    p = p0 + t * (v0 * g1 + t * (f0 * g2 + t * f1 * g3))
+    v = v0 * decay + t * (f0 * g1 + t * f1 * g2)
+    acc = (f0 - a * v0) * decay + t * f1 * g1
+    return p, v, acc
+
+
+def damped_clearance(seg: dict[str, Any], n: int, obstacle: Sphere | Cylinder, tol: float):
+    """The minimum signed distance (n,) to `obstacle` over the continuous damped path of n
+    flights (`damped_segments`), attained on the path and within `tol` of the minimum
+    (`branch_and_bound`). On an interval about t_m of half-width r h, with v'' = (f1 - a f0 +
+    a^2 v0) exp(-a t) bounded by its value at t = 0: |v| <= |v(t_m)| + |v'(t_m)| r h + |v''|
+    (r h)^2 / 2 and |v'| <= |v'(t_m)| + |v''| r h, per axis."""
+    h, a = seg["h"], seg["rate"]
+    jerk = np.abs(seg["f1"] - a * seg["f0"] + a * a * seg["v0"])  # >= |v''| on the sub-step
+
+    def path(idx, mid, r):
+        p, v, acc = damped_state(seg, idx, mid * h)
+        rt = (r * h)[:, None]
+        v_max = np.abs(v) + np.abs(acc) * rt + jerk[idx] * rt**2 / 2.0
+        a_max = np.abs(acc) + jerk[idx] * rt
+        return p, h * v, h * v_max, h * h * a_max  # in the normalised time s = t / h
+
+    ends = (seg["p0"], damped_state(seg, np.arange(len(seg["p0"])), np.full(len(seg["p0"]), h))[0])
+    return branch_and_bound(path, ends, n, obstacle, tol)
+
+
 # ----------------------------------------------------------------------------- the host's check
 
 
@@ -493,14 +619,16 @@ def reexamine(
     (n, 6)), re-flown by `fly_recorded(wind, eta0)` with their sub-step states recorded (the
     batch padded to one of few sizes, so few shapes compile): every sub-step minimised as in
     the kernel's window, and the flights that leaves uncertified by the roots of D'
-    (`exact_clearance`); the cylinders by `cylinder_clearance`. float64 whatever the flights'
-    dtype."""
+    (`exact_clearance`); the cylinders by `cylinder_clearance`; under drag every obstacle by
+    `damped_clearance`. float64 whatever the flights' dtype."""
     wind, eta0 = np.asarray(wind), np.asarray(eta0)
     n = len(wind)
     pad = padding(n, smallest=8)
     _, rec = fly_recorded(jnp.asarray(wind[pad]), jnp.asarray(eta0[pad]))
     states, us, ue = (np.asarray(rec[k]).astype(float) for k in ("states", "u_start", "u_end"))
     start = np.asarray(ref.x_nom[0], float) + eta0[pad].astype(float)
+    if plant.vv != 1.0:  # drag: no cubic form, every sub-step by branch and bound
+        return _damped_reexamine(plant, ref, start, states, us, ue, wind[pad].astype(float), n)
     cubics = path_cubics(plant, start, states, us, ue, wind[pad].astype(float))
     cylinders = [cylinder_clearance(cubics[:n], c, exact_tol(np.float64)) for c in ref.cylinders]
     if not ref.centers:
@@ -517,6 +645,23 @@ def reexamine(
     return functools.reduce(np.minimum, cylinders, upper)
 
 
+DAMPED_CHUNK = 64  # flights per branch and bound under drag (bounded memory)
+
+
+def _damped_reexamine(plant, ref, start, states, us, ue, wind, n: int) -> np.ndarray:
+    """`reexamine` under drag: the first n recorded flights, DAMPED_CHUNK at a time."""
+    obstacles = [Sphere(center=c, radius=r) for c, r in zip(ref.centers, ref.radii)]
+    obstacles += list(ref.cylinders)
+    best = np.full(n, np.inf)
+    for lo in range(0, n, DAMPED_CHUNK):
+        part = slice(lo, min(lo + DAMPED_CHUNK, n))
+        seg = damped_segments(plant, start[part], states[part], us[part], ue[part], wind[part])
+        for obstacle in obstacles:
+            clear = damped_clearance(seg, len(start[part]), obstacle, exact_tol(np.float64))
+            best[part] = np.minimum(best[part], clear)
+    return best
+
+
 def second_order(r: np.ndarray, value: np.ndarray, slope: np.ndarray, curvature: np.ndarray):
     """Lower bound of a function on [m - r, m + r] from its value and slope at m and a bound on
     the magnitude of its second derivative there."""
@@ -525,28 +670,11 @@ def second_order(r: np.ndarray, value: np.ndarray, slope: np.ndarray, curvature:
 
 def cylinder_clearance(cubics: np.ndarray, cylinder: Cylinder, tol: float) -> np.ndarray:
     """The minimum signed distance (n,) to `cylinder` over the continuous path of flights given
-    as sub-step cubics (n, N, S, 3, 4), attained on the path and within `tol` of the minimum.
-
-    Branch and bound on each sub-step's normalised time: an interval of half-width r about s_m
-    is dropped once a lower bound of f = sd(p(s)) on it exceeds the best value less `tol`. The
-    bounds, each valid on its own: f(s_m) - V r (V >= |p'| there, sd is 1-Lipschitz); where
-    that is positive, f(s_m) - |f'(s_m)| r - K r^2 / 2 with K = V^2 / d + A >= |f''| (outside
-    a convex set the distance's Hessian is at most 1 / d, A >= |p''|); and the same second-
-    order bounds of the side distance rho - R and the cap distances z - z_max, z_min - z,
-    which sd is never below (they hold inside, where a flight's minimum lies if it collides)."""
-    n = cubics.shape[0]
+    as sub-step cubics (n, N, S, 3, 4), attained on the path and within `tol` of the minimum
+    (`branch_and_bound`, the cubic's derivatives bounded on each interval)."""
     q = cubics.reshape(-1, 3, 4)
-    owner = np.repeat(np.arange(n), len(q) // max(n, 1))
-    best = np.full(n, np.inf)
-    ends = [cylinder.signed_distance(q[..., 0]), cylinder.signed_distance(np.sum(q, axis=-1))]
-    np.minimum.at(best, owner, np.minimum(*ends))
-    z_lo, z_hi = cylinder.z_range
-    center = np.asarray(cylinder.center)
-    idx, lo, hi = np.arange(len(q)), np.zeros(len(q)), np.ones(len(q))
-    for _ in range(200):  # halves the intervals: 200 levels is far below float resolution
-        if not len(idx):
-            break
-        mid, r = (lo + hi) / 2.0, (hi - lo) / 2.0
+
+    def path(idx, mid, r):
         a, s, rr = q[idx], mid[:, None], r[:, None]
         p = a[..., 0] + s * (a[..., 1] + s * (a[..., 2] + s * a[..., 3]))
         v = a[..., 1] + s * (2.0 * a[..., 2] + 3.0 * s * a[..., 3])
@@ -554,34 +682,90 @@ def cylinder_clearance(cubics: np.ndarray, cylinder: Cylinder, tol: float) -> np
         third = np.abs(a[..., 3])
         v_max = np.abs(v) + np.abs(acc) * rr + 3.0 * third * rr**2  # per axis, on the interval
         a_max = np.abs(acc) + 6.0 * third * rr
-        f = cylinder.signed_distance(p)
-        np.minimum.at(best, owner[idx], f)
+        return p, v, v_max, a_max
 
-        V, A = np.linalg.norm(v_max, axis=1), np.linalg.norm(a_max, axis=1)
-        low = f - V * r
-        slope = np.sum(cylinder.normal(p) * v, axis=1)
-        positive = low > 0
-        d = np.where(positive, low, 1.0)
-        low = np.where(positive, np.maximum(low, second_order(r, f, slope, V**2 / d + A)), low)
-        radial = p[:, :2] - center
-        rho = np.linalg.norm(radial, axis=1)
-        V_xy, A_xy = np.linalg.norm(v_max[:, :2], axis=1), np.linalg.norm(a_max[:, :2], axis=1)
-        rho_low = rho - V_xy * r
-        away = rho_low > 0  # off the axis on the whole interval: rho is smooth there
-        e_r = radial / np.where(rho > 0, rho, 1.0)[:, None]
-        side = second_order(
-            r,
-            rho - cylinder.radius,
-            np.sum(e_r * v[:, :2], axis=1),
-            V_xy**2 / np.where(away, rho_low, 1.0) + A_xy,
-        )
-        low = np.where(away, np.maximum(low, side), low)
-        if np.isfinite(z_hi):
-            low = np.maximum(low, second_order(r, p[:, 2] - z_hi, v[:, 2], a_max[:, 2]))
-        if np.isfinite(z_lo):
-            low = np.maximum(low, second_order(r, z_lo - p[:, 2], v[:, 2], a_max[:, 2]))
+    ends = (q[..., 0], np.sum(q, axis=-1))
+    return branch_and_bound(path, ends, cubics.shape[0], cylinder, tol)
+
+
+def branch_and_bound(
+    path: Callable[..., tuple[np.ndarray, ...]],
+    ends: tuple[np.ndarray, np.ndarray],
+    n: int,
+    obstacle: Sphere | Cylinder,
+    tol: float,
+) -> np.ndarray:
+    """The minimum signed distance (n,) to `obstacle` over the continuous path of flights whose
+    sub-steps (rows, the flights' in order) give `path(rows, mid, r)`: the position p, its
+    derivative v in the normalised time s and per-axis bounds of |p'| and |p''| on the
+    intervals [mid - r, mid + r]; `ends`, the positions at s = 0 and 1 (rows, 3). The result is
+    attained on the path and within `tol` of the minimum.
+
+    Branch and bound on each sub-step's normalised time: an interval of half-width r about s_m
+    is dropped once a lower bound of f = sd(p(s)) on it exceeds the best value less `tol`. The
+    bounds, each valid on its own: f(s_m) - V r (V >= |p'| there, sd is 1-Lipschitz); where
+    that is positive, f(s_m) - |f'(s_m)| r - K r^2 / 2 with K = V^2 / d + A >= |f''| (outside
+    a convex set the distance's Hessian is at most 1 / d, A >= |p''|); and the same second-
+    order bounds of the distance to a sphere's centre less its radius, or of a cylinder's side
+    distance rho - R and cap distances z - z_max, z_min - z, which sd is never below (they hold
+    inside, where a flight's minimum lies if it collides)."""
+    rows = len(ends[0])
+    owner = np.repeat(np.arange(n), rows // max(n, 1))
+    best = np.full(n, np.inf)
+    np.minimum.at(best, owner, np.minimum(*(obstacle.signed_distance(e) for e in ends)))
+    idx, lo, hi = np.arange(rows), np.zeros(rows), np.ones(rows)
+    for _ in range(200):  # halves the intervals: 200 levels is far below float resolution
+        if not len(idx):
+            break
+        mid, r = (lo + hi) / 2.0, (hi - lo) / 2.0
+        p, v, v_max, a_max = path(idx, mid, r)
+        f = obstacle.signed_distance(p)
+        np.minimum.at(best, owner[idx], f)
+        low = _interval_bound(obstacle, p, v, v_max, a_max, f, r)
         keep = low < best[owner[idx]] - tol
         idx, lo, hi, mid = idx[keep], lo[keep], hi[keep], mid[keep]
         idx = np.concatenate([idx, idx])
         lo, hi = np.concatenate([lo, mid]), np.concatenate([mid, hi])
     return best
+
+
+def _interval_bound(obstacle, p, v, v_max, a_max, f, r) -> np.ndarray:
+    """`branch_and_bound`'s lower bound of sd(p(s)) on the intervals about their midpoints."""
+    V, A = np.linalg.norm(v_max, axis=1), np.linalg.norm(a_max, axis=1)
+    low = f - V * r
+    slope = np.sum(obstacle.normal(p) * v, axis=1)
+    positive = low > 0
+    d = np.where(positive, low, 1.0)
+    low = np.where(positive, np.maximum(low, second_order(r, f, slope, V**2 / d + A)), low)
+    if isinstance(obstacle, Sphere):  # |p - c| - R, smooth off the centre
+        radial = p - np.asarray(obstacle.center)
+        return np.maximum(low, _radial_bound(radial, v, V, A, r, obstacle.radius))
+    z_lo, z_hi = obstacle.z_range
+    side = _radial_bound(
+        p[:, :2] - np.asarray(obstacle.center),
+        v[:, :2],
+        np.linalg.norm(v_max[:, :2], axis=1),
+        np.linalg.norm(a_max[:, :2], axis=1),
+        r,
+        obstacle.radius,
+    )
+    low = np.maximum(low, side)
+    if np.isfinite(z_hi):
+        low = np.maximum(low, second_order(r, p[:, 2] - z_hi, v[:, 2], a_max[:, 2]))
+    if np.isfinite(z_lo):
+        low = np.maximum(low, second_order(r, z_lo - p[:, 2], v[:, 2], a_max[:, 2]))
+    return low
+
+
+def _radial_bound(radial, v, V, A, r, radius) -> np.ndarray:
+    """Lower bound of rho - radius on the intervals, rho = |radial| (the offset from a centre
+    or axis, speed <= V, acceleration <= A there): second order where rho stays positive
+    (rho'' <= V^2 / rho + A), -inf elsewhere."""
+    rho = np.linalg.norm(radial, axis=1)
+    rho_low = rho - V * r
+    away = rho_low > 0  # off the centre on the whole interval: rho is smooth there
+    e_r = radial / np.where(rho > 0, rho, 1.0)[:, None]
+    bound = second_order(
+        r, rho - radius, np.sum(e_r * v, axis=1), V**2 / np.where(away, rho_low, 1.0) + A
+    )
+    return np.where(away, bound, -np.inf)

@@ -13,7 +13,8 @@ path; a sphere-only scenario compiles the same kernel as without it).
 Path clearance is sampled at every sub-step end (`fly`); between two ends the path can dip
 closer to an obstacle. `fly_bounded` adds a certified bound on that dip, `fly_exact` the
 minimum over the continuous path (`jaxscp.montecarlo.exact`), and `evaluate` uses them so that
-collision verdicts are exact for every flight.
+collision verdicts are exact for every flight (under drag, which has no cubic path, the
+flights the bound leaves open are minimised on the host).
 
 A policy gives the correction added to the nominal ramp from the deviation eta_k = x_k - x_nom_k
 observed at node k. Policies are pytrees with `node_inputs()` (arrays with a leading node axis,
@@ -423,10 +424,16 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
     J, C = len(ref.radii), len(ref.cylinders)  # spheres; cylinders (a generic path)
     if C and mode == "exact":  # the in-kernel refinement minimises sphere distances
         raise ConfigError(no_exact_cylinders("all"))
+    damped = plant.vv != 1.0  # drag: no cubic path form, the bounds of `exact.damped_form`
+    if damped and mode == "exact":
+        raise ConfigError(
+            "fly_exact refines the path's cubic form inside the kernel, which drag does not "
+            "have: use fly_bounded and exact.reexamine"
+        )
     stepped = isinstance(policy, ControllerPolicy)  # a Controller, its memory carried
     refine = mode == "exact" and J > 0  # nothing to refine without obstacles
     bounded = mode == "bounded" and J + C > 0
-    form = exact_clearance.polynomial_form(plant) if refine or bounded else {}
+    form = exact_clearance.polynomial_form(plant) if (refine or bounded) and not damped else {}
     b = ()  # one sample: scalar carries
     dtype = wind.dtype
     co = _coefficients(plant, wind.shape[1])
@@ -455,7 +462,7 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
         carry0.update(node_d2=tuple(d0), node_violation=zero)
     if bounded:  # the path's speed bound
         carry0["path_speed"] = zero
-        if form["wind2"]:
+        if damped or form["wind2"]:
             carry0["wind_max"] = zero
 
     def node_step(carry, xs):
@@ -522,7 +529,17 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
             out["path_gap"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_gap"], mins[J:]))
         v_end = [closed_form(co["v_end"], i)[0] for i in range(3)]
         out["x"] = tuple(pi[-1] for pi in p) + tuple(v_end)
-        if bounded:  # in the interval |p'| <= (|v_k| + |v_k+1| + A_k dt) / 2 + |w| (drift)
+        if bounded and damped:  # |v(t)| <= |v_k| + F t and <= e^{a (dt - t)} (|v_k+1| +
+            # F (dt - t)) for |u / m + g + a w| <= F: at most their values at t = dt / 2
+            wmax = exact_clearance.wind_norm(w, plant.wind_axes)
+            speeds = [jnp.sqrt(sum(v[3 + i] ** 2 for i in range(3))) for v in (x, out["x"])]
+            force = jnp.maximum(*(_accel_norm(plant, u) for u in (us, ue)))
+            half = (force + exact_clearance.damped_form(plant)["rate"] * wmax) * plant.dt / 2.0
+            growth = plant.vv ** (-plant.n_substeps / 2.0)  # e^{a dt / 2}
+            speed = jnp.maximum(speeds[0] + half, growth * (speeds[1] + half))
+            out["wind_max"] = jnp.maximum(carry["wind_max"], wmax)
+            out["path_speed"] = jnp.maximum(carry["path_speed"], speed)
+        elif bounded:  # in the interval |p'| <= (|v_k| + |v_k+1| + A_k dt) / 2 + |w| (drift)
             wmax = exact_clearance.wind_norm(w, plant.wind_axes)
             speeds = [jnp.sqrt(sum(v[3 + i] ** 2 for i in range(3))) for v in (x, out["x"])]
             accel = jnp.maximum(*(_accel_norm(plant, u) for u in (us, ue)))
@@ -892,7 +909,8 @@ def exact_path_clearance(
     n = len(wind)
     if n == 0:
         return np.zeros(0)
-    if ref.cylinders:  # no in-kernel refinement: every flight minimised on the host
+    if ref.cylinders or plant.vv != 1.0:  # no in-kernel refinement (cylinders, drag): every
+        # flight minimised on the host
 
         def recorded(w, e):
             return fly_batch(plant, ref, policy, w, e, with_ratio, record=True)
@@ -962,7 +980,8 @@ def evaluate(
         the smallest sampled minimum of the n flights (so the strategy's minimum over the
         flights is exact too); the others keep the sampled minimum, an upper bound at most
         their dip bound (a few mm) above the continuous one;
-    "all": min_clearance_path exact for every flight (a slower kernel);
+    "all": min_clearance_path exact for every flight (a slower kernel; under drag every
+        flight re-examined on the host);
     "sampled": clearance at the sub-step ends only (`fly`).
     `report`, when given, receives per strategy the number of flights re-examined exactly.
     The same as `fly_samples` over consecutive pieces of range(n) (anywhere), then `refine`."""
@@ -1002,11 +1021,6 @@ def fly_samples(
     samples; `bar`, a tqdm bar to advance."""
     if exactness not in EXACTNESS:
         raise ValueError(f"exactness must be one of {EXACTNESS}, got {exactness!r}")
-    if exactness != "sampled" and plant.vv != 1.0:
-        raise ConfigError(
-            f"exactness: {exactness!r} verdicts need the path's cubic form, which drag does not "
-            "have; use exactness = 'sampled' (clearance at the sub-step ends)"
-        )
     if exactness == "all" and any(ref.cylinders for ref, _, _ in flights.values()):
         raise ConfigError(no_exact_cylinders(exactness))
     n = stop - start
@@ -1040,7 +1054,8 @@ def fly_samples(
             if exactness == "sampled":
                 fly_chunk = fly_batch
             else:
-                fly_chunk = fly_batch_exact if exactness == "all" else fly_batch_bounded
+                in_kernel = exactness == "all" and plant.vv == 1.0  # drag: on the host
+                fly_chunk = fly_batch_exact if in_kernel else fly_batch_bounded
             out = {
                 name: fly_chunk(plant, ref, policy, wind, eta0, with_ratio)
                 for name, (ref, policy, with_ratio) in flights.items()
