@@ -159,6 +159,20 @@ def _parser() -> argparse.ArgumentParser:
         "-q", "--quiet", action="store_true", help="print only warnings and errors on stderr"
     )
 
+    figures = sub.add_parser(
+        "figures",
+        help="redraw a Monte Carlo result folder's figures from its recorded flights",
+        description="Redraw the Monte Carlo figures of a result folder (RESULTS/<name>/) from "
+        "the flights and histograms its run recorded (flights.npz) and the scenario its "
+        "manifest.json records: no flight, no solver. Each figure is drawn into a temporary "
+        "folder and then replaces its old file in FOLDER/figures/; the other figures there "
+        "(the nominal's, the funnel's) are kept.",
+    )
+    figures.add_argument("folder", type=Path, help="result folder, e.g. results/montecarlo")
+    figures.add_argument(
+        "-q", "--quiet", action="store_true", help="print only warnings and errors on stderr"
+    )
+
     bench = sub.add_parser(
         "bench",
         help="measure throughput into RESULTS/bench/bench.csv",
@@ -475,6 +489,44 @@ def _sample_number(text: str) -> int:
         raise CliError(f"--sample: a sample number or 'adversarial', got {text!r}") from None
 
 
+def _redraw_figures(folder: Path) -> list[Path]:
+    """Redraw a Monte Carlo result folder's figures (`montecarlo.figures.draw`) into a
+    temporary folder beside them, then move each over its old file in folder/figures: an
+    interrupted or failed redraw leaves every figure whole. Returns their paths."""
+    import shutil
+    import tempfile
+    import zipfile
+
+    from jaxscp.montecarlo import figures
+
+    if not folder.is_dir():
+        what = "is a file" if folder.exists() else "no such folder"
+        raise CliError(f"{folder}: {what}, not a Monte Carlo result folder")
+    for name in (figures.FILE, "manifest.json"):
+        if not (folder / name).is_file():
+            raise CliError(
+                f"{folder}: not a Monte Carlo result folder (no {name}; `jaxscp run` writes one "
+                "for a study with a [montecarlo] table)"
+            )
+    tmp = Path(tempfile.mkdtemp(prefix=".figures-", dir=folder))
+    try:
+        for name in (figures.FILE, "manifest.json"):
+            shutil.copyfile(folder / name, tmp / name)
+        try:
+            drawn = figures.draw(tmp)
+        except (KeyError, ValueError, zipfile.BadZipFile) as err:
+            raise CliError(f"{folder}: cannot read its recorded figures data ({err})") from None
+        target = folder / "figures"
+        target.mkdir(exist_ok=True)
+        written = []
+        for path in drawn:
+            os.replace(path, target / path.name)
+            written.append(target / path.name)
+        return written
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def _check(paths: list[Path], strategies: bool = False) -> int:
     """`ok: <name> (...)` per valid study, with `strategies` a line per section that flies
     strategies; one error line per invalid one (status 2)."""
@@ -552,6 +604,9 @@ def _command(args: argparse.Namespace) -> int:
             sample = args.sample if args.sample == ADVERSARIAL else _sample_number(args.sample)
             folder = write_replay(study, args.results, args.strategy, args.wind_class, sample)
             print(f"wrote {folder}")
+        elif args.command == "figures":
+            written = _redraw_figures(args.folder)
+            print(f"wrote {len(written)} figures into {args.folder / 'figures'}")
         elif args.command == "bench":
             from jaxscp.bench import run_bench
 

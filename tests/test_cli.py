@@ -933,3 +933,79 @@ def test_the_cli_runs_blas_single_threaded_unless_told(user, want):
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == want
+
+
+def recorded_folder(folder: Path, paper) -> Path:
+    """A Monte Carlo result folder as a run leaves it: flights.npz (one strategy's flights
+    along the nominal's straight line, histograms of two classes), manifest.json, and a
+    figure of another section."""
+    from jaxscp.montecarlo import figures
+
+    line = np.linspace([-10.0, 0.0, 0.0], [10.0, 0.0, 0.0], 1 + 20 * 4)
+    recorded = figures.Recorded(
+        wind_class="constant",
+        w_max=1.0,
+        flights={
+            "lqr": figures.Flights(
+                paths=np.stack([line, line + [0.0, 0.5, 0.0]]),
+                collided=np.array([True, False]),
+                nominal=np.zeros((21, 6)),
+            )
+        },
+        histograms={
+            c: {"lqr": figures.histogram(np.linspace(-1.0, 1.0, 9))}
+            for c in ("constant", "sinusoid")
+        },
+        ratios={},
+    )
+    (folder / "figures").mkdir(parents=True)
+    figures.save(recorded, folder / figures.FILE)
+    (folder / "manifest.json").write_text(json.dumps({"configuration": paper.to_mapping()}))
+    (folder / "figures" / "nominal_xy.png").write_bytes(b"the nominal section's figure")
+    (folder / "figures" / "min_clearance.png").write_bytes(b"a stale figure")
+    return folder
+
+
+def test_figures_redraws_a_monte_carlo_folder(tmp_path, capsys, paper):
+    from jaxscp.montecarlo import figures
+
+    folder = recorded_folder(tmp_path / "run", paper)
+    assert main(["figures", str(folder)]) == 0
+    assert capsys.readouterr().out == f"wrote 2 figures into {folder / 'figures'}\n"
+    drawn = {p.name: p.read_bytes() for p in (folder / "figures").iterdir()}
+    assert set(drawn) == {"nominal_xy.png", "flights_lqr.png", "min_clearance.png"}
+    assert drawn["nominal_xy.png"] == b"the nominal section's figure"  # other figures kept
+    # the same figures as montecarlo.figures.draw, drawn in another folder
+    expected = figures.draw(recorded_folder(tmp_path / "again", paper))
+    assert {p.name: p.read_bytes() for p in expected} == {
+        k: v for k, v in drawn.items() if k != "nominal_xy.png"
+    }
+    assert sorted(p.name for p in folder.iterdir()) == ["figures", "flights.npz", "manifest.json"]
+
+
+@pytest.mark.parametrize(
+    "make, words",
+    [
+        (lambda f: None, "no such folder, not a Monte Carlo result folder"),
+        (lambda f: f.write_text("x"), "is a file, not a Monte Carlo result folder"),
+        (lambda f: f.mkdir(), "not a Monte Carlo result folder (no flights.npz"),
+        (lambda f: (f.mkdir(), (f / "flights.npz").write_bytes(b"x")), "(no manifest.json"),
+        (
+            lambda f: (
+                f.mkdir(),
+                (f / "flights.npz").write_bytes(b"not a zip"),
+                (f / "manifest.json").write_text("{}"),
+            ),
+            "cannot read its recorded figures data",
+        ),
+    ],
+)
+def test_figures_of_a_folder_that_is_no_monte_carlo_result(tmp_path, capsys, make, words):
+    folder = tmp_path / "run"
+    make(folder)
+    assert main(["figures", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"jaxscp: error: {folder}: ") and words in err
+    assert not (folder / "figures").exists()
+    if folder.is_dir():
+        assert not [p for p in folder.iterdir() if p.name.startswith(".figures-")]
