@@ -99,8 +99,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--scheduler",
         metavar="tcp://HOST:PORT",
-        help="dask.distributed scheduler for the strategies run through an executor "
-        "(receding_scp); overrides the study's montecarlo.scheduler",
+        help="dask.distributed scheduler that flies the Monte Carlo's chunks of samples "
+        "(every strategy); overrides the study's montecarlo.scheduler",
     )
 
     check = sub.add_parser(

@@ -103,25 +103,46 @@ class _Setup:
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class _Piece:
     """One chunk of an evaluation: samples start..stop - 1 of a class, flown padded to `size`
-    (the in-process chunk's shape)."""
+    (the in-process chunk's shape) on `devices` XLA devices. `setup` is anything picklable
+    with `flights()` -> (plant, flights), `batch(wind_class)` and `x64` (`_Setup`, or the
+    Monte Carlo section's linear strategies)."""
 
-    setup: _Setup
+    setup: Any
     wind_class: str
     start: int
     stop: int
     size: int
     exactness: str
+    devices: int
+
+
+_BUILT: dict[bytes, tuple] = {}  # pickled setup's digest -> its (plant, flights), per process
+
+
+def _built(setup: Any) -> tuple:
+    """`setup.flights()`, built once per process for every piece of the same setup."""
+    import hashlib
+    import pickle
+
+    key = hashlib.sha256(pickle.dumps(setup)).digest()
+    if key not in _BUILT:
+        if len(_BUILT) >= 4:
+            _BUILT.pop(next(iter(_BUILT)))
+        _BUILT[key] = setup.flights()
+    return _BUILT[key]
 
 
 def _fly_piece(piece: _Piece) -> Any:
     """`rollout.fly_samples` of one chunk, in whatever process runs it."""
     import jax
 
+    from jaxscp.executor import check_devices
     from jaxscp.montecarlo import rollout
 
     if piece.setup.x64:
         jax.config.update("jax_enable_x64", True)
-    plant, flights = piece.setup.flights()
+    check_devices(piece.devices)
+    plant, flights = _built(piece.setup)
     batch = piece.setup.batch(piece.wind_class)
     return rollout.fly_samples(
         plant,
@@ -134,6 +155,50 @@ def _fly_piece(piece: _Piece) -> Any:
         label=piece.wind_class,
         pad_to=piece.size,
     )
+
+
+def fly_pieces(
+    executor: Executor,
+    setup: Any,
+    plant: Any,
+    flights: Mapping[str, tuple],
+    wind_class: str,
+    n: int,
+    chunk_size: int,
+    exactness: str = "verdicts",
+    on_samples: Callable[[int], None] | None = None,
+    label: str = "",
+) -> dict[str, dict[str, np.ndarray]]:
+    """`rollout.evaluate` of `setup`'s flights (here `plant`, `flights`) through n samples of
+    a wind class, its chunks (the in-process chunks: `chunk_size` samples per device) flown
+    on `executor` and the flagged verdicts made exact here: the same results.
+    `on_samples(count)` reports each chunk's samples as it arrives."""
+    import jax
+
+    from jaxscp.montecarlo import rollout
+
+    devices = jax.device_count()
+    pieces = [
+        _Piece(
+            setup=setup,
+            wind_class=wind_class,
+            start=int(idx[0]),
+            stop=min(int(idx[-1]) + 1, n),
+            size=len(idx),
+            exactness=exactness,
+            devices=devices,
+        )
+        for idx in rollout.chunks(n, chunk_size * devices, devices)
+    ]
+
+    sizes = iter([p.stop - p.start for p in pieces])  # results arrive in piece order
+
+    def done(_: Any) -> None:
+        if on_samples is not None:
+            on_samples(next(sizes))
+
+    flown = executor.map(_fly_piece, pieces, on_result=done)
+    return rollout.refine(plant, flights, flown, exactness, label or wind_class)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -334,19 +399,9 @@ def evaluate(
                 exactness=exactness,
             )
             continue
-        pieces = [
-            _Piece(
-                setup=setup,
-                wind_class=wind_class,
-                start=int(idx[0]),
-                stop=min(int(idx[-1]) + 1, n),
-                size=len(idx),
-                exactness=exactness,
-            )
-            for idx in rollout.chunks(n, chunk_size)
-        ]
-        flown = executor.map(_fly_piece, pieces)
-        samples[wind_class] = rollout.refine(plant, flights, flown, exactness, wind_class)
+        samples[wind_class] = fly_pieces(
+            executor, setup, plant, flights, wind_class, n, chunk_size, exactness
+        )
     funnels = tuple(name for name, c in controllers.items() if _is_funnel(c))
     return Evaluation(
         samples=samples, channel=scenario.wind_channel, w_max=wind.w_max, funnels=funnels

@@ -1,6 +1,7 @@
-"""Executors for work that is not batched: a local process pool, or a `dask.distributed`
-scheduler. Both run a top-level (picklable) function over a list of tasks and return the results
-in task order; what a task computes must not depend on where it ran."""
+"""Executors for the Monte Carlo evaluator's tasks (chunks of samples, cvxpy flights): a local
+process pool, or a `dask.distributed` scheduler. Both run a top-level (picklable) function over a
+list of tasks and return the results in task order; what a task computes must not depend on
+where it ran (`check_devices`)."""
 
 from __future__ import annotations
 
@@ -32,6 +33,20 @@ def check_address(address: str, field: str = "scheduler") -> None:
     if not _ADDRESS.match(address):
         raise ConfigError(
             f"{field}: expected a scheduler address like tcp://HOST:PORT, got {address!r}"
+        )
+
+
+def check_devices(expected: int) -> None:
+    """Raise RuntimeError unless this process sees `expected` XLA devices, the count of the
+    process that sent the task: a sharded chunk's last digits depend on it (set
+    XLA_FLAGS=--xla_force_host_platform_device_count on the workers as the CLI does here)."""
+    import jax
+
+    if jax.device_count() != expected:
+        raise RuntimeError(
+            f"this worker has {jax.device_count()} XLA devices, the process that sent the "
+            f"task {expected}: set XLA_FLAGS=--xla_force_host_platform_device_count="
+            f"{expected} on the workers, so that a chunk flies as it would there"
         )
 
 

@@ -12,6 +12,7 @@ from jaxscp.executor import (
     DaskExecutor,
     LocalExecutor,
     check_address,
+    check_devices,
     cpu_count,
     open_executor,
 )
@@ -114,3 +115,11 @@ def test_open_executor_picks_the_pool():
     assert open_executor("", 3).n_workers == 3
     with pytest.raises(ConfigError, match="workers: must be >= 1"):
         LocalExecutor(0)
+
+
+def test_a_task_from_a_process_with_other_devices_is_refused():
+    import jax
+
+    check_devices(jax.device_count())
+    with pytest.raises(RuntimeError, match="xla_force_host_platform_device_count="):
+        check_devices(jax.device_count() + 1)

@@ -4,6 +4,7 @@ in-process loop, a local pool, a dask LocalCluster), the solver columns, and the
 errors. A 6-interval version of the paper scenario keeps the cvxpy flights fast."""
 
 import dataclasses
+import pickle
 
 import jax.numpy as jnp
 import numpy as np
@@ -184,6 +185,74 @@ def test_every_executor_gives_the_same_table(small, pool, dask_executor, tmp_pat
     assert len(samples) == 8 and samples["fuel"].nunique() >= 4  # two tasks per class
 
 
+class PicklingExecutor:
+    """Runs every task in this process, the function, each task and each result through
+    pickle as a pool sends them; counts the tasks per worker function."""
+
+    description = "in-process, pickled"
+    n_workers = 2
+
+    def __init__(self):
+        self.calls = {}
+
+    def map(self, fn, tasks, on_result=None):
+        out = []
+        for task in tasks:
+            fly = pickle.loads(pickle.dumps(fn))
+            result = pickle.loads(pickle.dumps(fly(pickle.loads(pickle.dumps(task)))))
+            self.calls[fn.__name__] = self.calls.get(fn.__name__, 0) + 1
+            if on_result is not None:
+                on_result(result)
+            out.append(result)
+        return out
+
+
+def every_family(**kw):
+    """A linear, a tracking and a batched receding strategy, in chunks of 4 samples."""
+    base = dict(
+        strategies=["lqr", "tracking_scp", "receding_scp"],
+        receding_backend="batched",
+        samples=8,
+        chunk_size=4,
+        tracking_samples=8,
+        tracking_horizon=3,
+        receding_samples=2,
+        figure_samples=2,
+        falsify_iterations=0,
+        receding_falsify_iterations=0,
+    )
+    return mc_config(**(base | kw))
+
+
+def tables(folder):
+    return [(folder / f).read_bytes() for f in ("summary.csv", "comparisons.csv", "samples.csv")]
+
+
+def test_every_family_through_a_pickling_executor_gives_the_same_tables(small, tmp_path):
+    """workers > 1: the linear strategy's chunks, the tracking chunks and the batched receding
+    batch all travel (pickled) through the executor, and the tables are byte-identical to the
+    in-process run's."""
+    run_section(small, tmp_path / "in_process", every_family(workers=1))
+    executor = PicklingExecutor()
+    entry, _, samples = run_section(small, tmp_path / "pickled", every_family(workers=2), executor)
+    # two classes: 2 linear chunks each, 2 tracking chunks each, one receding batch
+    assert executor.calls == {"_fly_piece": 4, "fly_task": 4, "fly_batched_task": 1}
+    assert entry["receding"]["receding_scp"]["executor"].endswith("in-process, pickled")
+    assert tables(tmp_path / "pickled") == tables(tmp_path / "in_process")
+    assert samples.groupby("strategy")["fuel"].nunique().min() >= 2
+
+
+@pytest.mark.slow  # ~1 min: every worker compiles the batched solvers (or reads them cached)
+def test_every_family_on_a_pool_and_a_cluster_gives_the_same_tables(
+    small, pool, dask_executor, tmp_path
+):
+    run_section(small, tmp_path / "in_process", every_family(workers=1))
+    for name, ex in (("pool", pool), ("dask", dask_executor)):
+        entry, _, _ = run_section(small, tmp_path / name, every_family(workers=2), ex)
+        assert entry["receding"]["receding_scp"]["executor"].endswith(ex.description)
+        assert tables(tmp_path / name) == tables(tmp_path / "in_process"), name
+
+
 def test_section_rows_and_solver_columns(small, tmp_path):
     study, nominal = small
     cfg = mc_config(strategies=["receding_scp"], figure_samples=2)
@@ -268,6 +337,20 @@ def test_settings_that_are_fine():
     assert section.MonteCarloConfig().workers == 0  # one process per core
     with pytest.raises(ConfigError, match="--scheduler: expected a scheduler address"):
         RunOptions(scheduler="10.0.0.2")
+
+
+def test_a_scheduler_or_workers_above_one_spread_every_strategy():
+    lqr = dict(strategies=["lqr"])
+    assert not section.spreads(mc_config(**lqr, workers=0), RunOptions())
+    assert not section.spreads(mc_config(**lqr, workers=1), RunOptions())
+    assert section.spreads(mc_config(**lqr, workers=2), RunOptions())
+    assert section.spreads(mc_config(**lqr), RunOptions(scheduler="tcp://10.0.0.2:8786"))
+    with section.prepare(mc_config(**lqr, workers=0), RunOptions()) as ex:
+        assert ex is None  # nothing runs on an executor
+    with section.prepare(mc_config(**lqr, workers=2), RunOptions()) as ex:
+        assert isinstance(ex, LocalExecutor) and ex.n_workers == 2
+    with section.prepare(mc_config(workers=0), RunOptions()) as ex:  # receding_scp, cvxpy
+        assert isinstance(ex, LocalExecutor)
 
 
 def test_bench_rows(small, pool):

@@ -296,6 +296,46 @@ def evaluate_batched(
     return metrics, kept, {STATUSES[i]: int(k) for i, k in enumerate(counts) if k}
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class BatchedTask:
+    """One receding strategy's batch for an executor: `evaluate_batched` of every class's
+    winds (n, N, P, 3), on `devices` XLA devices. The batch is the unit the batched solver
+    flies in this process (its chunks of `settings.chunk` samples iterate until all of them
+    converge, so a sample's last digits depend on its chunk): sent whole, it flies the same."""
+
+    scenario: Scenario
+    scp: ScpConfig
+    nominal: Trajectory  # numpy arrays
+    winds: dict[str, np.ndarray]
+    n_substeps: int
+    keep_paths: int
+    walls: tuple[HalfSpace, ...] = ()
+    warc: bool = False
+    settings: RecedingSettings = DEFAULT_SETTINGS
+    devices: int = 1
+
+
+def fly_batched_task(
+    task: BatchedTask,
+) -> tuple[dict[str, dict[str, np.ndarray]], np.ndarray, dict[str, int]]:
+    """The executor's worker function: `evaluate_batched` of the task (float64)."""
+    from jaxscp.executor import check_devices
+
+    jax.config.update("jax_enable_x64", True)
+    check_devices(task.devices)
+    return evaluate_batched(
+        task.scenario,
+        task.scp,
+        task.nominal,
+        task.winds,
+        task.n_substeps,
+        task.keep_paths,
+        walls=task.walls,
+        warc=task.warc,
+        settings=task.settings,
+    )
+
+
 def _flight_metrics(scenario: Scenario, flights):
     """The per-sample metrics of batched receding flights."""
     return _metrics(

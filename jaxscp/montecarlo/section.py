@@ -20,8 +20,15 @@ same batch, with cvxpy through an executor (`receding_backend = "cvxpy"`: a loca
 JAX solver (`"batched"`). Their rows carry the same solver columns (present whenever a tracking
 or receding strategy is). With the batched solver their adversarial column comes from the same
 cross-entropy search (`receding_falsify_population` x `receding_falsify_iterations` flights);
-through cvxpy they have none. The executor changes how fast, never what: the table is the same
-whichever executor flew the samples.
+through cvxpy they have none.
+
+With a scheduler, or a pool of `workers` > 1 (`spreads`), every phase's chunks of samples go
+through that executor: the linear strategies' and the funnel check's chunks
+(`evaluation.fly_pieces`: flown there, their flagged verdicts made exact here), the tracking
+chunks (`tracking.TrackingTask`), each receding variant's batch for the batched solver
+(`receding.BatchedTask`) and the cvxpy receding tasks. A task holds plain arrays and frozen
+configs; a worker rebuilds and compiles what it needs once per process. The executor changes
+how fast, never what: the tables are the same whichever executor flew the samples.
 
 `run` wires these phases together, one function each (linear strategies, tracking, receding,
 funnel check, adversarial search), and writes their results. The flights the figures draw are
@@ -50,12 +57,14 @@ import pandas as pd
 
 from jaxscp import registry
 from jaxscp.config import W_MAX_LIMIT, ConfigError, Scenario, wind_directions
+from jaxscp.evaluation import fly_pieces
 from jaxscp.executor import check_address, open_executor
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import adversarial, compare, figures, receding, rollout, stats, tracking
 from jaxscp.obstacles import Sphere
 from jaxscp.registry import TRACKING_HORIZON, TRACKING_MARGIN
 from jaxscp.scp import HalfSpace
+from jaxscp.trajectory import Trajectory
 from jaxscp.wind import PER_INTERVAL, WIND_CLASSES, WindSpec, sample_wind
 
 log = logging.getLogger("jaxscp")
@@ -87,8 +96,9 @@ class MonteCarloConfig:
     tracking_margin: float = TRACKING_MARGIN  # m, added to every radius by tracking_scp_margin
     tracking_samples: int = 1000  # per wind class: the first of the same `samples`
     receding_samples: int = 100  # per wind class (receding_scp): the first of the same `samples`
-    scheduler: str = ""  # dask.distributed scheduler for receding_scp, tcp://HOST:PORT; "": local
-    workers: int = 0  # local pool processes for receding_scp; 0: one per CPU core
+    scheduler: str = ""  # dask.distributed scheduler, tcp://HOST:PORT: every strategy's chunks
+    workers: int = 0  # local pool processes; > 1: every strategy's chunks; 0: receding (cvxpy)
+    # only, one per CPU core
     receding_backend: Literal["cvxpy", "batched"] = "cvxpy"  # receding: executor or batched JAX
     receding_wall_normal: tuple[float, float, float] = (0.0, 1.0, 0.0)  # receding_scp_halfspace
     receding_wall_offset: float = 2.0  # m, its wall normal . p <= offset
@@ -288,19 +298,25 @@ def validate(cfg: MonteCarloConfig, scenario: Scenario) -> None:
         )
 
 
+def _scheduler(cfg: MonteCarloConfig, options) -> str:
+    """The scheduler of `options` (the CLI's --scheduler) or of `cfg`; "": a local pool."""
+    return cfg.scheduler if options.scheduler is None else options.scheduler
+
+
+def spreads(cfg: MonteCarloConfig, options) -> bool:
+    """Whether every strategy's chunks of samples fly on the executor (a scheduler, or a pool
+    of `workers` > 1), not only receding_scp's through cvxpy."""
+    return bool(_scheduler(cfg, options)) or cfg.workers > 1
+
+
 def prepare(cfg: MonteCarloConfig, options) -> AbstractContextManager:
-    """The executor receding_scp runs on, opened before the study does any work: the scheduler
-    of `options` (the CLI's --scheduler) or of `cfg`, else a local pool of `cfg.workers`.
-    Raises ConfigError when the scheduler cannot be reached."""
-    scheduler = cfg.scheduler if options.scheduler is None else options.scheduler
-    if not cfg.executor_strategies:
-        if scheduler:
-            log.warning(
-                "montecarlo: scheduler %s not used (no strategy runs through the executor)",
-                scheduler,
-            )
+    """The executor, opened before the study does any work: the scheduler (`_scheduler`),
+    else a local pool of `cfg.workers`; none when nothing runs on one (no scheduler,
+    workers <= 1 and no receding strategy through cvxpy). Raises ConfigError when the
+    scheduler cannot be reached."""
+    if not (cfg.executor_strategies or spreads(cfg, options)):
         return nullcontext()
-    return open_executor(scheduler, cfg.workers)
+    return open_executor(_scheduler(cfg, options), cfg.workers)
 
 
 def _funnel(ctx, cfg: MonteCarloConfig) -> rollout.Funnel | None:
@@ -344,7 +360,12 @@ class _Evaluation:
 def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     """Write summary.csv, comparisons.csv, flights.npz (the figures' flights, recorded as they
     are flown), samples.csv when asked, and the figures drawn from flights.npz; return manifest
-    entries."""
+    entries. With `spreads`, every phase's chunks of samples fly on the executor."""
+    with _executor(ctx, cfg) as executor:
+        return _run(ctx, cfg, executor, executor if spreads(cfg, ctx.options) else None)
+
+
+def _run(ctx, cfg: MonteCarloConfig, executor, spread) -> dict[str, Any]:
     scenario = ctx.study.scenario
     funnel = _funnel(ctx, cfg)
     plant = rollout.make_plant(scenario, cfg.n_substeps, cfg.axes)
@@ -357,18 +378,19 @@ def run(ctx, cfg: MonteCarloConfig) -> dict[str, Any]:
     ev.timings["sampled_s"] = ev.timings["tracking_s"] = 0.0
     receding_winds = {}
     for wind_class in cfg.wind_classes:
-        firsts = _sampled(ctx, cfg, plant, flights, wind_class, max(n_track, n_rec), ev)
+        n_capture = max(n_track, n_rec)
+        firsts = _sampled(ctx, cfg, (plant, flights, funnel), wind_class, n_capture, ev, spread)
         if n_track:
-            _tracking(ctx, cfg, plans, wind_class, firsts[:n_track], ev)
+            _tracking(ctx, cfg, plans, wind_class, firsts[:n_track], ev, spread)
         if n_rec:
             receding_winds[wind_class] = firsts[:n_rec]
-    receding_entries = _receding(ctx, cfg, receding_winds, ev) if n_rec else {}
+    receding_entries = _receding(ctx, cfg, receding_winds, ev, executor, spread) if n_rec else {}
     solver_strategies = (*plans, *cfg.receding_strategies)
     _summary_rows(cfg, scenario, funnel, solver_strategies, ev)
     if plans:
         _log_tracking(plans, n_track * len(plans) * len(cfg.wind_classes), ev)
     if funnel is not None and "funnel" in flights:
-        _funnel_check(ctx, cfg, plant, flights["funnel"], funnel, check_spec, ev)
+        _funnel_check(ctx, cfg, plant, flights["funnel"], funnel, check_spec, ev, spread)
     with ev.timed("adversarial_s"):
         worst = _adversarial(cfg, plant, flights, spec, check_spec)
         falsified = _falsify(ctx, cfg, _falsify_scores(ctx, cfg, plans), spec)
@@ -398,10 +420,12 @@ def _figure_count(cfg: MonteCarloConfig) -> int:
     return min(cfg.figure_samples, cfg.samples)
 
 
-def _sampled(ctx, cfg, plant, flights, wind_class: str, n_capture: int, ev) -> np.ndarray:
-    """The linear-feedback strategies through a wind class's samples (`rollout.evaluate`),
-    into ev.per_class; the first class's first figure flights recorded. Returns the class's
-    first `n_capture` winds, for the solver strategies."""
+def _sampled(ctx, cfg, linear, wind_class: str, n_capture: int, ev, spread) -> np.ndarray:
+    """The linear-feedback strategies (`linear`: plant, flights, funnel) through a wind class's
+    samples (`rollout.evaluate`, or its chunks on `spread`), into ev.per_class; the first
+    class's first figure flights recorded. Returns the class's first `n_capture` winds, for
+    the solver strategies."""
+    plant, flights, funnel = linear
     captured: list[np.ndarray] = []  # the first n_capture winds of this class's batch
     draw = sample_batch(cfg, ctx.study.scenario, wind_class)
 
@@ -414,7 +438,16 @@ def _sampled(ctx, cfg, plant, flights, wind_class: str, n_capture: int, ev) -> n
 
     result: dict[str, dict[str, np.ndarray]] = {}
     with ev.timed("sampled_s"):
-        if flights:
+        if flights and spread is not None:
+            setup = _LinearSetup.of(ctx, cfg, funnel, tuple(flights))
+            result = _fly_spread(ctx, cfg, spread, setup, plant, flights, wind_class, cfg.samples)
+            ev.rollouts += cfg.samples * len(flights)
+            devices = jax.device_count()  # the in-process chunks draw the captured winds
+            for idx in rollout.chunks(cfg.samples, cfg.chunk_size * devices, devices):
+                if idx[0] >= n_capture:
+                    break
+                batch(idx)
+        elif flights:
             result = rollout.evaluate(
                 plant, flights, batch, cfg.samples, cfg.chunk_size, ctx.options.progress, wind_class
             )
@@ -450,9 +483,23 @@ def _tracking_plans(ctx, cfg: MonteCarloConfig, ev) -> dict[str, Any]:
         )
 
 
-def _tracking(ctx, cfg, plans, wind_class: str, winds: np.ndarray, ev) -> None:
-    """The tracking strategies through a wind class's first winds (`tracking.evaluate`), into
-    ev.per_class; the first class's first flights kept for the figures."""
+def _tracking_recipe(ctx, cfg: MonteCarloConfig) -> tracking.PlanRecipe:
+    """What a worker builds the tracking plans of `_tracking_plans` from."""
+    return tracking.PlanRecipe(
+        scenario=ctx.study.scenario,
+        scp=ctx.study.scp,
+        nominal=_numpy(ctx.nominal),
+        names=cfg.tracking_strategies,
+        horizon=cfg.tracking_horizon,
+        margin=cfg.tracking_margin,
+        n_substeps=cfg.n_substeps,
+    )
+
+
+def _tracking(ctx, cfg, plans, wind_class: str, winds: np.ndarray, ev, spread) -> None:
+    """The tracking strategies through a wind class's first winds (`tracking.evaluate`, its
+    chunks on `spread` when given), into ev.per_class; the first class's first flights kept
+    for the figures."""
     n_track = len(winds)
 
     def wind_of(idx):
@@ -469,6 +516,8 @@ def _tracking(ctx, cfg, plans, wind_class: str, winds: np.ndarray, ev) -> None:
             keep,
             ctx.options.progress,
             f"tracking {wind_class}",
+            executor=spread,
+            recipe=_tracking_recipe(ctx, cfg) if spread is not None else None,
         )
     ev.per_class[wind_class].update(track)
     if keep:
@@ -497,22 +546,34 @@ def _keep_solver_paths(ctx, paths: dict[str, np.ndarray], metrics: dict, ev) -> 
         )
 
 
-def _receding(ctx, cfg, winds: dict[str, np.ndarray], ev) -> dict[str, dict[str, Any]]:
-    """The receding strategies through every class's first winds (an executor or the batched
-    solver), into ev.per_class; returns their manifest entries."""
+def _receding(ctx, cfg, winds: dict[str, np.ndarray], ev, executor, spread) -> dict[str, dict]:
+    """The receding strategies through every class's first winds (cvxpy on `executor`, or the
+    batched solver here or, one strategy's batch a task, on `spread`), into ev.per_class;
+    returns their manifest entries."""
     keep = min(cfg.figure_samples, cfg.receding_samples)
     entries = {}
-    with ev.timed("receding_s"), _executor(ctx, cfg) as executor:
+    with ev.timed("receding_s"):
+        batches = {}
+        if spread is not None and cfg.receding_backend == "batched":
+            batches = _fly_receding_batches(ctx, cfg, spread, winds, keep)
         for name in cfg.receding_strategies:
             t1 = time.perf_counter()
-            metrics, paths, statuses = _fly_receding(ctx, cfg, executor, winds, keep, name)
-            seconds = time.perf_counter() - t1
+            if name in batches:
+                (metrics, paths, statuses), seconds = batches[name]
+            else:
+                metrics, paths, statuses = _fly_receding(ctx, cfg, executor, winds, keep, name)
+                seconds = time.perf_counter() - t1
             for wind_class, m in metrics.items():
                 ev.per_class[wind_class][name] = m
             if keep:
                 first = metrics[cfg.wind_classes[0]]
                 _keep_solver_paths(ctx, {name: paths}, {name: first}, ev)
-            entries[name] = _receding_entry(cfg, name, executor, statuses, seconds, ev.per_class)
+            where = "batched JAX solver"
+            if name in batches:
+                where = f"batched JAX solver on {spread.description}"
+            elif cfg.receding_backend == "cvxpy":
+                where = executor.description
+            entries[name] = _receding_entry(cfg, name, where, statuses, seconds, ev.per_class)
     return entries
 
 
@@ -545,22 +606,31 @@ def _log_tracking(plans: dict, samples_run: int, ev) -> None:
     )
 
 
-def _funnel_check(ctx, cfg, plant, flight, funnel, check_spec: WindSpec, ev) -> None:
-    """The funnel's gains from starts in E_0 through every class (rows `funnel_check`), and the
-    containment-ratio figure's flights (starts on the boundary of E_0) recorded."""
+def _funnel_check(ctx, cfg, plant, flight, funnel, check_spec: WindSpec, ev, spread) -> None:
+    """The funnel's gains from starts in E_0 through every class (rows `funnel_check`; its
+    chunks on `spread` when given), and the containment-ratio figure's flights (starts on the
+    boundary of E_0) recorded."""
     scenario = ctx.study.scenario
     ref, policy, _ = flight
+    checked = {"funnel_check": (ref, policy, True)}
     with ev.timed("funnel_check_s"):
         for wind_class in cfg.wind_classes:
-            m = rollout.evaluate(
-                plant,
-                {"funnel_check": (ref, policy, True)},
-                funnel_check_batch(cfg, scenario, funnel, wind_class),
-                cfg.funnel_samples,
-                cfg.chunk_size,
-                ctx.options.progress,
-                f"funnel check {wind_class}",
-            )["funnel_check"]
+            label = f"funnel check {wind_class}"
+            if spread is not None:
+                setup = _LinearSetup.of(ctx, cfg, funnel, ("funnel",), check=True)
+                m = _fly_spread(
+                    ctx, cfg, spread, setup, plant, checked, wind_class, cfg.funnel_samples, label
+                )["funnel_check"]
+            else:
+                m = rollout.evaluate(
+                    plant,
+                    checked,
+                    funnel_check_batch(cfg, scenario, funnel, wind_class),
+                    cfg.funnel_samples,
+                    cfg.chunk_size,
+                    ctx.options.progress,
+                    label,
+                )["funnel_check"]
             ev.rollouts += cfg.funnel_samples
             row = stats.summary_row(
                 "funnel_check", wind_class, scenario.wind_channel, check_spec.w_max, m, True
@@ -738,10 +808,12 @@ def linear_flights(
 ) -> dict[str, tuple[rollout.Reference, rollout.Policy, bool]]:
     """The linear-feedback strategies `names` as (reference, policy, with_ratio)."""
     scenario = ctx.study.scenario
-    dtype = cfg.array_dtype
-    source = rollout.PolicySource(
-        scenario=scenario, lqr_gains=tracking_gains(scenario, ctx.study.lqr), funnel=funnel
-    )
+    gains = tracking_gains(scenario, ctx.study.lqr)
+    return _policies(scenario, ctx.nominal, gains, funnel, names, cfg.array_dtype)
+
+
+def _policies(scenario, nominal, lqr_gains, funnel, names, dtype) -> dict[str, tuple]:
+    source = rollout.PolicySource(scenario=scenario, lqr_gains=lqr_gains, funnel=funnel)
     flights = {}
     for name in names:
         policy = rollout.POLICIES[name](source, dtype)
@@ -749,9 +821,80 @@ def linear_flights(
             ref = rollout.reference(scenario, funnel.x_nom, funnel.u_nom, dtype, funnel)
             flights[name] = (ref, policy, True)
         else:
-            ref = rollout.reference(scenario, ctx.nominal.x, ctx.nominal.u, dtype)
+            ref = rollout.reference(scenario, nominal.x, nominal.u, dtype)
             flights[name] = (ref, policy, False)
     return flights
+
+
+@dataclass(frozen=True, kw_only=True)
+class _LinearSetup:
+    """What a worker needs to fly chunks of the linear strategies `names` (picklable, the
+    `setup` of `evaluation.fly_pieces`): the study's samples, or with `check` the funnel
+    check's (the funnel's flight from starts in E_0)."""
+
+    cfg: MonteCarloConfig
+    scenario: Scenario
+    nominal: Any  # Trajectory, numpy arrays
+    lqr_gains: np.ndarray  # (N, 3, 6)
+    funnel: rollout.Funnel | None
+    names: tuple[str, ...]
+    check: bool = False
+    x64: bool = True
+
+    @classmethod
+    def of(cls, ctx, cfg: MonteCarloConfig, funnel, names: tuple[str, ...], check: bool = False):
+        return cls(
+            cfg=cfg,
+            scenario=ctx.study.scenario,
+            nominal=_numpy(ctx.nominal),
+            lqr_gains=np.asarray(tracking_gains(ctx.study.scenario, ctx.study.lqr)),
+            funnel=funnel,
+            names=names,
+            check=check,
+            x64=bool(jax.config.read("jax_enable_x64")),
+        )
+
+    def flights(self) -> tuple[rollout.Plant, dict[str, tuple]]:
+        """The plant and the flights (reference, policy, with_ratio), as `run` builds them."""
+        cfg = self.cfg
+        plant = rollout.make_plant(self.scenario, cfg.n_substeps, cfg.axes)
+        flights = _policies(
+            self.scenario, self.nominal, self.lqr_gains, self.funnel, self.names, cfg.array_dtype
+        )
+        if self.check:
+            ref, policy, _ = flights["funnel"]
+            flights = {"funnel_check": (ref, policy, True)}
+        return plant, flights
+
+    def batch(self, wind_class: str) -> Callable:
+        """`batch(indices)` of the class's samples (or funnel-check samples)."""
+        if self.check:
+            return funnel_check_batch(self.cfg, self.scenario, self.funnel, wind_class)
+        return sample_batch(self.cfg, self.scenario, wind_class)
+
+
+def _numpy(nominal: Trajectory) -> Trajectory:
+    """The nominal with numpy arrays, for a task."""
+    return Trajectory(x=np.asarray(nominal.x), u=np.asarray(nominal.u), t=np.asarray(nominal.t))
+
+
+def _fly_spread(ctx, cfg, spread, setup, plant, flights, wind_class, n, label=""):
+    """`rollout.evaluate` of the setup's flights with its chunks flown on `spread`."""
+    from tqdm import tqdm
+
+    label = label or wind_class
+    with tqdm(total=n, disable=not ctx.options.progress, desc=label, unit="sample") as bar:
+        return fly_pieces(
+            spread,
+            setup,
+            plant,
+            flights,
+            wind_class,
+            n,
+            cfg.chunk_size,
+            on_samples=bar.update,
+            label=label,
+        )
 
 
 def sample_batch(cfg: MonteCarloConfig, scenario: Scenario, wind_class: str) -> Callable:
@@ -868,11 +1011,10 @@ def _executor(ctx, cfg: MonteCarloConfig) -> AbstractContextManager:
     return nullcontext(opened) if opened is not None else prepare(cfg, ctx.options)
 
 
-def _receding_entry(cfg, name, executor, statuses, seconds, per_class) -> dict[str, Any]:
-    """The manifest entry of one receding strategy, logged."""
+def _receding_entry(cfg, name, where: str, statuses, seconds, per_class) -> dict[str, Any]:
+    """The manifest entry of one receding strategy flown `where`, logged."""
     samples_run = cfg.receding_samples * len(cfg.wind_classes)
     rate = samples_run / max(seconds, 1e-9)
-    where = executor.description if cfg.receding_backend == "cvxpy" else "batched JAX solver"
     if statuses.get("solver_failed") or statuses.get("infeasible"):
         log.warning(
             "montecarlo: %s: %d re-solves without a plan (the previous plan was flown on); "
@@ -902,6 +1044,32 @@ def _receding_entry(cfg, name, executor, statuses, seconds, per_class) -> dict[s
         "adversarial": "skipped: no gradient through the re-solves; the cross-entropy search "
         "needs the batched backend and receding_falsify_population/iterations > 0",
     }
+
+
+def _fly_receding_batches(ctx, cfg, spread, winds: dict[str, np.ndarray], keep: int) -> dict:
+    """Every receding strategy's batch (the batched solver) a task on `spread`: per strategy
+    its `evaluate_batched` result and the seconds until it arrived."""
+    wall = HalfSpace(normal=cfg.receding_wall_normal, offset=cfg.receding_wall_offset)
+    tasks = [
+        receding.BatchedTask(
+            scenario=ctx.study.scenario,
+            scp=ctx.study.scp,
+            nominal=_numpy(ctx.nominal),
+            winds=winds,
+            n_substeps=cfg.n_substeps,
+            keep_paths=keep,
+            devices=jax.device_count(),
+            **receding.variant(name, wall),
+        )
+        for name in cfg.receding_strategies
+    ]
+    t0, arrived = time.perf_counter(), []
+    results = spread.map(
+        receding.fly_batched_task,
+        tasks,
+        on_result=lambda _: arrived.append(time.perf_counter() - t0),
+    )
+    return dict(zip(cfg.receding_strategies, zip(results, arrived)))
 
 
 def _fly_receding(

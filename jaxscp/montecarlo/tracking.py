@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Mapping
 from functools import partial
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -36,9 +37,13 @@ from jaxscp.metrics import flight_metrics, sphere_arrays
 from jaxscp.simulate import SubstepMaps, substep_maps
 from jaxscp.trajectory import Trajectory
 
+if TYPE_CHECKING:
+    from jaxscp.executor import Executor
+
 DEFAULT_SETTINGS = AdmmSettings()
 FLAG_COLUMNS = ("solver_flagged", "solver_flagged_nodes")  # added to the summary
 _COMPILED: set[tuple] = set()  # closed loops this process has flown: they compile no more
+_PLANS: dict[tuple, dict] = {}  # a worker's plans, per recipe
 
 
 def expand_wind(wind: jax.Array, n_substeps: int) -> jax.Array:
@@ -141,6 +146,91 @@ def make_plans(
     return plans
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PlanRecipe:
+    """What `make_plans` needs (picklable): a worker builds the plans from it once."""
+
+    scenario: Scenario
+    scp: ScpConfig
+    nominal: Trajectory  # numpy arrays
+    names: tuple[str, ...]
+    horizon: int
+    margin: float  # m
+    n_substeps: int
+    settings: AdmmSettings = DEFAULT_SETTINGS
+
+    def plans(self) -> dict[str, TrackingPlan]:
+        """The plans, built once per process."""
+        nom = self.nominal
+        key = (
+            self.scenario,
+            self.scp,
+            self.names,
+            self.horizon,
+            self.margin,
+            self.n_substeps,
+            self.settings,
+            *(np.asarray(a).tobytes() for a in (nom.x, nom.u, nom.t)),
+        )
+        if key not in _PLANS:
+            _PLANS[key] = make_plans(
+                self.scenario,
+                self.scp,
+                self.nominal,
+                self.names,
+                self.horizon,
+                self.margin,
+                self.n_substeps,
+                self.settings,
+            )
+        return _PLANS[key]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrackingTask:
+    """One chunk for an executor: every plan of `recipe` through winds (c, N, P, 3), the
+    positions along the first `keep` flights kept; flown on `devices` XLA devices."""
+
+    recipe: PlanRecipe
+    winds: np.ndarray
+    keep: int
+    devices: int
+
+
+def _fly_chunk(
+    scenario: Scenario,
+    plans: Mapping[str, TrackingPlan],
+    wind: jax.Array,
+    keep: int,
+    bar=None,
+    label: str = "",
+) -> dict[str, tuple[dict[str, np.ndarray], np.ndarray | None]]:
+    """Every plan through a chunk's winds: per strategy the per-sample metrics and the
+    positions along the first `keep` flights (None if 0); `bar`, a tqdm bar `label`led."""
+    out = {}
+    for name, plan in plans.items():
+        key = (name, plan.horizon, plan.margin, plan.maps.n_substeps, wind.shape)
+        compiling = bar is not None and key not in _COMPILED
+        if compiling:  # XLA compiles the closed loop on its first chunk
+            bar.set_description_str(f"{label} (compiling)".strip())
+        flights = plan.fly(wind)
+        paths = np.asarray(flights.path[:keep, :, :3]) if keep else None
+        out[name] = (sample_metrics(scenario, flights), paths)
+        if compiling:
+            _COMPILED.add(key)
+            bar.set_description_str(label)
+    return out
+
+
+def fly_task(task: TrackingTask) -> dict[str, tuple[dict[str, np.ndarray], np.ndarray | None]]:
+    """The executor's worker function: every plan through the task's winds (float64)."""
+    from jaxscp.executor import check_devices
+
+    jax.config.update("jax_enable_x64", True)
+    check_devices(task.devices)
+    return _fly_chunk(task.recipe.scenario, task.recipe.plans(), jnp.asarray(task.winds), task.keep)
+
+
 def evaluate(
     scenario: Scenario,
     plans: Mapping[str, TrackingPlan],
@@ -150,43 +240,49 @@ def evaluate(
     keep_paths: int = 0,
     progress: bool = False,
     label: str = "",
+    executor: Executor | None = None,
+    recipe: PlanRecipe | None = None,
 ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, np.ndarray]]:
     """Fly every plan through the same n samples, `wind_of(indices)` giving their winds
     (c, N, P, 3), in equal chunks of at most `chunk_size` (the last padded, so one shape is
     compiled). Returns per strategy the per-sample metrics (n,) and the positions along the
-    first `keep_paths` flights (keep, N S + 1, 3), for figures."""
+    first `keep_paths` flights (keep, N S + 1, 3), for figures. With an `executor` the chunks
+    fly there, each worker building the plans from `recipe` (that `plans` came from): the
+    same results."""
     from tqdm import tqdm
 
     from jaxscp.montecarlo.rollout import chunks
 
-    parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in plans}
-    paths: dict[str, list[np.ndarray]] = {name: [] for name in plans}
+    pieces = list(chunks(n, chunk_size))
+    kept = [max(0, min(keep_paths, n) - int(idx[0])) for idx in pieces]
+    counts = [min(len(idx), n - int(idx[0])) * len(plans) for idx in pieces]
     total = n * len(plans)
     with tqdm(total=total, disable=not progress, desc=label, unit="sample", leave=False) as bar:
-        for idx in chunks(n, chunk_size):
-            wind = wind_of(idx)
-            kept = max(0, min(keep_paths, n) - int(idx[0]))
-            for name, plan in plans.items():
-                key = (name, plan.horizon, plan.margin, plan.maps.n_substeps, wind.shape)
-                compiling = key not in _COMPILED
-                if compiling:  # XLA compiles the closed loop on its first chunk
-                    bar.set_description_str(f"{label} (compiling)".strip())
-                flights = plan.fly(wind)
-                parts[name].append(sample_metrics(scenario, flights))
-                if kept:
-                    paths[name].append(np.asarray(flights.path[:kept, :, :3]))
-                if compiling:
-                    _COMPILED.add(key)
-                    bar.set_description_str(label)
-                bar.update(min(len(idx), n - int(idx[0])))
+        if executor is None:
+            flown = []
+            for idx, keep, count in zip(pieces, kept, counts):
+                flown.append(_fly_chunk(scenario, plans, wind_of(idx), keep, bar, label))
+                bar.update(count)
+        else:
+            tasks = [
+                TrackingTask(
+                    recipe=recipe,
+                    winds=np.asarray(wind_of(idx)),
+                    keep=keep,
+                    devices=jax.device_count(),
+                )
+                for idx, keep in zip(pieces, kept)
+            ]
+            arrived = iter(counts)
+            flown = executor.map(fly_task, tasks, on_result=lambda _: bar.update(next(arrived)))
     metrics = {
-        name: {k: np.concatenate([p[k] for p in ps])[:n] for k in ps[0]}
-        for name, ps in parts.items()
+        name: {k: np.concatenate([c[name][0][k] for c in flown])[:n] for k in flown[0][name][0]}
+        for name in plans
     }
-    kept_paths = {
-        name: np.concatenate(ps)[:keep_paths] if ps else np.zeros((0, 0, 3))
-        for name, ps in paths.items()
-    }
+    kept_paths = {}
+    for name in plans:
+        ps = [c[name][1] for c in flown if c[name][1] is not None]
+        kept_paths[name] = np.concatenate(ps)[:keep_paths] if ps else np.zeros((0, 0, 3))
     return metrics, kept_paths
 
 
