@@ -87,3 +87,28 @@ def section_context(study, nominal, out, resources=None, **options):
         options=RunOptions(progress=False, **options),
         resources=resources or {},
     )
+
+
+# The default run spreads whole files over two processes (`--dist loadfile`), handing them out
+# in collection order: the files that take longest (mostly XLA compiling their kernels) go
+# first, so that neither process is left with a long file at the end. Order only; every test
+# runs as before.
+LONGEST_FIRST = (
+    "test_montecarlo_exact.py",
+    "test_montecarlo.py",
+    "test_batched_receding.py",
+    "test_replay.py",
+    "test_montecarlo_receding.py",
+    "test_importance.py",
+    "test_montecarlo_section.py",
+    "test_api.py",
+    "test_drag.py",
+    "test_montecarlo_tracking.py",
+    "test_falsify.py",
+    "test_batched.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files keep order

@@ -68,7 +68,7 @@ def setup(paper, nominal):
 def fly(setup, horizon, wind, settings=SETTINGS, x0=None):
     scenario, config, nominal, maps, _ = setup
     problems = tracking_problems(scenario, config, nominal, horizon, MARGIN, settings)
-    x0 = jnp.asarray(nominal.x[0] if x0 is None else x0)
+    x0 = jnp.broadcast_to(jnp.asarray(nominal.x[0] if x0 is None else x0), (len(wind), 6))
     return problems, fly_sharded(
         problems, jnp.asarray(nominal.u), x0, jnp.asarray(wind), maps, settings
     )
@@ -142,9 +142,10 @@ def test_closed_loop_equals_cvxpy_closed_loop(setup):
 def test_infeasible_and_unconverged_samples_are_flagged(setup):
     scenario, config, nominal, _, wind = setup
     # Sample 0 starts 0.5 m above the plane that the state box pins: infeasible at node 0.
-    x0 = np.tile(np.asarray(nominal.x[0]), (3, 1))
+    # All six winds, so the closed loop is the one the agreement test compiled.
+    x0 = np.tile(np.asarray(nominal.x[0]), (len(wind), 1))
     x0[0, 2] += 0.5
-    _, flights = fly(setup, 2, wind[:3], x0=x0)
+    _, flights = fly(setup, 2, wind, x0=x0)
     assert not bool(flights.feasible[0, 0])
     assert int(flights.failed_node[0]) == 0
     assert bool(np.all(flights.feasible[1:, 0]))
@@ -161,7 +162,7 @@ def test_infeasible_and_unconverged_samples_are_flagged(setup):
     assert not engine.solve_once(dataclasses.replace(first, radius_margin=MARGIN), ref).ok
     # No iterations, no polish, no retry: every solve is flagged unconverged and never applied.
     starved = dataclasses.replace(SETTINGS, iterations=0, polish_steps=0, retry_rounds=0)
-    _, flights = fly(setup, 2, wind[:2], starved)
+    _, flights = fly(setup, 2, wind, starved)
     assert not np.any(np.asarray(flights.converged))
     np.testing.assert_array_equal(np.asarray(flights.failed_node), 0)
     np.testing.assert_allclose(

@@ -1,9 +1,11 @@
 import numpy as np
 import pandas as pd
+import pytest
 
 from jaxscp.bench import COLUMNS, run_bench
 
 
+@pytest.mark.slow  # every bench phase compiled once: about 80 s on 2 cores
 def test_bench_quick_writes_the_table(tmp_path):
     folder = run_bench(tmp_path, quick=True)
     frame = pd.read_csv(folder / "bench.csv")

@@ -152,6 +152,7 @@ def test_tracking_score_is_its_flights_clearance_and_batch_independent(paper, no
     np.testing.assert_allclose(alone.score(u[8:]), got[8:], rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.slow  # 2.6e4 exact-verdict flights in three shapes (45 s); closed forms stay
 def test_escape_estimate_against_direct_sampling(shrunk):
     """Escapes of an undersized funnel (Q_k times 0.8, constant y-wind up to 1 m/s): the
     importance estimate with a defensive share and direct sampling of the same score on 2e4

@@ -163,6 +163,7 @@ def test_flagged_samples_are_counted_not_dropped(paper, nominal, engine, tmp_pat
         assert (tmp_path / "figures" / f).stat().st_size > 1000
 
 
+@pytest.mark.slow  # horizon 1 compiles its own loop; horizon 2 (the default) stays
 def test_horizon_one_zero_wind_flies_the_nominal(paper, nominal, tmp_path):
     """With horizon 1 and no margin the subproblem's optimum is the nominal's next node: the
     calm flight's fuel is the nominal's. (With the 1 m margin the calm flight leaves the

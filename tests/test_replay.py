@@ -148,6 +148,7 @@ def test_jaxscp_replay_writes_the_sample(paper, tmp_path, capsys):
     assert "flew samples 0..39" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # cvxpy receding replay (25 s); the default batched backend's replay stays
 def test_a_receding_replay_is_its_task_flown_again(small, tmp_path):  # noqa: F811
     """receding_scp on the 6-interval scenario: sample 2 flown again as the task that flew it
     (with the linear strategies' chunks giving its wind) has its batch row's metrics."""
