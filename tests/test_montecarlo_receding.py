@@ -15,7 +15,7 @@ from conftest import section_context
 from jaxscp.closed_loop import fly
 from jaxscp.config import ConfigError, from_mapping
 from jaxscp.executor import DaskExecutor, LocalExecutor
-from jaxscp.montecarlo import receding, section, tracking
+from jaxscp.montecarlo import receding, rollout, section, tracking
 from jaxscp.montecarlo.stats import SUMMARY_COLUMNS
 from jaxscp.scp import ScpEngine
 from jaxscp.simulate import substep_maps
@@ -240,6 +240,30 @@ def test_every_family_through_a_pickling_executor_gives_the_same_tables(small, t
     assert entry["receding"]["receding_scp"]["executor"].endswith("in-process, pickled")
     assert tables(tmp_path / "pickled") == tables(tmp_path / "in_process")
     assert samples.groupby("strategy")["fuel"].nunique().min() >= 2
+
+
+def test_the_funnel_and_its_check_through_a_pickling_executor_give_the_same_tables(
+    paper, nominal, tmp_path
+):
+    """The funnel's chunks and the funnel check's (starts in E_0) travel as linear pieces;
+    the paper scenario, whose LQR funnel is well conditioned."""
+    from test_montecarlo import lyapunov_funnel
+
+    from jaxscp.lqr import tracking_gains
+
+    K = tracking_gains(paper.scenario, paper.lqr)
+    rollout.funnel_to_npz(lyapunov_funnel(paper.scenario, nominal, K, 1.0), tmp_path / "f.npz")
+    funnel = dict(
+        strategies=["lqr", "funnel"], funnel_file=str(tmp_path / "f.npz"), funnel_samples=8
+    )
+    run_section((paper, nominal), tmp_path / "in_process", every_family(**funnel, workers=1))
+    executor = PicklingExecutor()
+    cfg = every_family(**funnel, workers=2)
+    run_section((paper, nominal), tmp_path / "pickled", cfg, executor)
+    assert executor.calls == {"_fly_piece": 8}  # 2 classes x 2 chunks, sampled and checked
+    assert tables(tmp_path / "pickled") == tables(tmp_path / "in_process")
+    summary = pd.read_csv(tmp_path / "pickled" / "summary.csv")
+    assert (summary["strategy"] == "funnel_check").sum() == 2
 
 
 @pytest.mark.slow  # ~1 min: every worker compiles the batched solvers (or reads them cached)
