@@ -96,9 +96,8 @@ class MonteCarloConfig:
     tracking_margin: float = TRACKING_MARGIN  # m, added to every radius by tracking_scp_margin
     tracking_samples: int = 1000  # per wind class: the first of the same `samples`
     receding_samples: int = 100  # per wind class (receding_scp): the first of the same `samples`
-    scheduler: str = ""  # dask.distributed scheduler, tcp://HOST:PORT: every strategy's chunks
-    workers: int = 0  # local pool processes; > 1: every strategy's chunks; 0: receding (cvxpy)
-    # only, one per CPU core
+    scheduler: str = ""  # dask.distributed scheduler tcp://HOST:PORT: flies every strategy
+    workers: int = 0  # pool processes; > 1: fly every strategy; 0: one per core, cvxpy receding
     receding_backend: Literal["cvxpy", "batched"] = "cvxpy"  # receding: executor or batched JAX
     receding_wall_normal: tuple[float, float, float] = (0.0, 1.0, 0.0)  # receding_scp_halfspace
     receding_wall_offset: float = 2.0  # m, its wall normal . p <= offset
