@@ -35,6 +35,7 @@ class StrategyInfo:
     """What a strategy is and where it flies."""
 
     name: str
+    label: str  # how prose (the README's generated paragraphs) names it
     description: str  # one line: what it commands
     family: Family
     sections: tuple[Section, ...]  # the study sections that fly it
@@ -51,6 +52,7 @@ BOTH: tuple[Section, ...] = ("strategies", "montecarlo")
 STRATEGIES: dict[str, StrategyInfo] = _entries(
     StrategyInfo(
         name="open_loop",
+        label="open loop",
         description="the nominal controls, no correction (thesis 6.2)",
         family="feedback",
         sections=BOTH,
@@ -58,6 +60,7 @@ STRATEGIES: dict[str, StrategyInfo] = _entries(
     ),
     StrategyInfo(
         name="lqr",
+        label="LQR",
         description="u = u_nom - K_k (x_k - x_nom_k), LQR gains about the nominal (thesis 6.3)",
         family="feedback",
         sections=BOTH,
@@ -65,6 +68,7 @@ STRATEGIES: dict[str, StrategyInfo] = _entries(
     ),
     StrategyInfo(
         name="receding_scp",
+        label="receding SCP",
         description="the SCP re-solved over the remaining horizon from every node (thesis 6.4)",
         family="receding SCP",
         sections=BOTH,
@@ -72,6 +76,7 @@ STRATEGIES: dict[str, StrategyInfo] = _entries(
     ),
     StrategyInfo(
         name="receding_scp_halfspace",
+        label="receding SCP with the wall",
         description="receding_scp with a soft wall normal . p <= offset (thesis 6.5.1)",
         family="receding SCP",
         sections=BOTH,
@@ -79,6 +84,7 @@ STRATEGIES: dict[str, StrategyInfo] = _entries(
     ),
     StrategyInfo(
         name="receding_scp_warc",
+        label="WARC",
         description="receding_scp with the observed drift added to every re-solve (WARC, 6.5.2)",
         family="receding SCP",
         sections=BOTH,
@@ -86,6 +92,7 @@ STRATEGIES: dict[str, StrategyInfo] = _entries(
     ),
     StrategyInfo(
         name="tracking_scp",
+        label="tracking SCP",
         description="one convex subproblem per node towards the nominal (thesis 6.6)",
         family="tracking SCP",
         sections=BOTH,
@@ -93,6 +100,7 @@ STRATEGIES: dict[str, StrategyInfo] = _entries(
     ),
     StrategyInfo(
         name="tracking_scp_margin",
+        label="tracking with margin",
         description="tracking_scp with every obstacle grown by tracking_margin (thesis 6.7)",
         family="tracking SCP",
         sections=BOTH,
@@ -101,6 +109,7 @@ STRATEGIES: dict[str, StrategyInfo] = _entries(
     ),
     StrategyInfo(
         name="funnel",
+        label="the funnel's feedback",
         description="the funnel certificate's feedback gains about its nominal (thesis 5)",
         family="funnel",
         sections=("montecarlo",),

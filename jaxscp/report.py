@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from jaxscp.registry import STRATEGIES
+
 MISSING = "—"
 
 
@@ -133,17 +135,7 @@ def strategies_table(strategies: pd.DataFrame, thesis: dict[str, str] | None = N
     return _markdown(header, rows)
 
 
-# How the paragraphs name strategies and wind classes.
-STRATEGY_NAMES: dict[str, str] = {
-    "open_loop": "open loop",
-    "lqr": "LQR",
-    "funnel": "the funnel's feedback",
-    "tracking_scp": "tracking SCP",
-    "tracking_scp_margin": "tracking with margin",
-    "receding_scp": "receding SCP",
-    "receding_scp_halfspace": "receding SCP with the wall",
-    "receding_scp_warc": "WARC",
-}
+# How the paragraphs name wind classes (strategies: `registry.StrategyInfo.label`).
 CLASS_NAMES: dict[str, str] = {"one_minus_cos": "1−cos"}
 
 # The pairs the comparisons paragraph reads (a, b), in this order, where comparisons.csv has them.
@@ -158,7 +150,8 @@ LEVEL = 0.05  # family-wise level of the Holm-adjusted exact McNemar p-values
 
 
 def _strategy(name: str) -> str:
-    return STRATEGY_NAMES.get(name, name)
+    info = STRATEGIES.get(name)
+    return name if info is None else info.label
 
 
 def _classes(names: list[str], of: int = 0) -> str:
