@@ -208,13 +208,14 @@ class PicklingExecutor:
 
 
 def every_family(**kw):
-    """A linear, a tracking and a batched receding strategy, in chunks of 4 samples."""
+    """A linear, a tracking and a batched receding strategy, two chunks of 8 samples per class
+    (the linear kernels are the ones the other tests here compile)."""
     base = dict(
         strategies=["lqr", "tracking_scp", "receding_scp"],
         receding_backend="batched",
-        samples=8,
-        chunk_size=4,
-        tracking_samples=8,
+        samples=16,
+        chunk_size=8,
+        tracking_samples=16,
         tracking_horizon=3,
         receding_samples=2,
         figure_samples=2,
@@ -228,20 +229,27 @@ def tables(folder):
     return [(folder / f).read_bytes() for f in ("summary.csv", "comparisons.csv", "samples.csv")]
 
 
-def test_every_family_through_a_pickling_executor_gives_the_same_tables(small, tmp_path):
-    """workers > 1: the linear strategy's chunks, the tracking chunks and the batched receding
-    batch all travel (pickled) through the executor, and the tables are byte-identical to the
-    in-process run's."""
-    run_section(small, tmp_path / "in_process", every_family(workers=1))
+@pytest.mark.parametrize("with_tracking", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_every_family_through_a_pickling_executor_gives_the_same_tables(
+    small, tmp_path, with_tracking
+):
+    """workers > 1: the linear strategy's chunks and the batched receding batch travel
+    (pickled) through the executor, and the tables are byte-identical to the in-process run's
+    (with the tracking chunks too: -m slow, here and on a pool and a cluster)."""
+    families = every_family().strategies if with_tracking else ["lqr", "receding_scp"]
+    run_section(small, tmp_path / "in_process", every_family(strategies=families, workers=1))
     executor = PicklingExecutor()
-    entry, _, samples = run_section(small, tmp_path / "pickled", every_family(workers=2), executor)
-    # two classes: 2 linear chunks each, 2 tracking chunks each, one receding batch
-    assert executor.calls == {"_fly_piece": 4, "fly_task": 4, "fly_batched_task": 1}
+    cfg = every_family(strategies=families, workers=2)
+    entry, _, samples = run_section(small, tmp_path / "pickled", cfg, executor)
+    # two classes: 2 linear chunks each, (2 tracking chunks each,) one receding batch
+    calls = {"_fly_piece": 4, "fly_batched_task": 1} | ({"fly_task": 4} if with_tracking else {})
+    assert executor.calls == calls
     assert entry["receding"]["receding_scp"]["executor"].endswith("in-process, pickled")
     assert tables(tmp_path / "pickled") == tables(tmp_path / "in_process")
     assert samples.groupby("strategy")["fuel"].nunique().min() >= 2
 
 
+@pytest.mark.slow  # 47 s: the paper scenario's funnel kernels in their own shapes
 def test_the_funnel_and_its_check_through_a_pickling_executor_give_the_same_tables(
     paper, nominal, tmp_path
 ):
