@@ -58,7 +58,7 @@ def test_drift_closed_form_worst_check():
             assert margin < 0.2
 
 
-@pytest.mark.parametrize("axes", [(0, 1, 2), (1,)])
+@pytest.mark.parametrize("axes", [pytest.param((0, 1, 2), marks=pytest.mark.slow), (1,)])
 def test_cross_entropy_reaches_the_closed_form_worst(axes):
     spec = drift_spec(axes)
     r = falsify.cross_entropy_search(

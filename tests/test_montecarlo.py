@@ -349,6 +349,7 @@ def test_adversarial_beats_random_on_undersized_funnel(setup, paper, nominal):
     assert worst.eta0 @ np.linalg.inv(funnel.Q[0]) @ worst.eta0 <= 1 + 1e-9
 
 
+@pytest.mark.slow  # 15 s; the wind-axes products and the gradient checks stay
 def test_adversarial_ascent_stays_in_the_wind_axes(setup):
     """The ascent direction is the gradient within the study's wind axes: a plant that sees
     every axis and one that sees only y find the same worst open-loop flight."""

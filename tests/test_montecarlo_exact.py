@@ -444,6 +444,7 @@ def test_drag_exact_clearance_matches_the_dense_check(drag_setup, strategy, wind
     assert np.median(sampled - np.asarray(lower)) < 5e-3  # and a useful one: mostly mm
 
 
+@pytest.mark.slow  # 12 s; drag's dense check and the drift case of this test stay
 def test_drag_collision_between_substep_ends_is_caught(drag_setup):
     """Under drag, a sphere that the path enters only between sub-step ends: sampled clear,
     dense and exact verdicts colliding."""

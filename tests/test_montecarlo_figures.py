@@ -34,16 +34,15 @@ def recorded_run(paper, nominal, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("recorded")
     K = tracking_gains(paper.scenario, paper.lqr)
     rollout.funnel_to_npz(lyapunov_funnel(paper.scenario, nominal, K, 0.5), tmp / "funnel.npz")
-    cfg = mc_config(
-        strategies=["lqr", "funnel"],
-        wind_classes=["piecewise_interval", "telegraph"],
+    cfg = mc_config(  # test_replay's run (its compiled programs), with figures
+        strategies=["open_loop", "lqr", "funnel"],
+        wind_classes=["constant", "telegraph"],
         w_max=0.5,
-        samples=32,
-        funnel_samples=32,
         funnel_file=str(tmp / "funnel.npz"),
+        funnel_samples=200,
         figure_samples=N_DRAWN,
         adversarial_starts=2,
-        adversarial_steps=1,
+        adversarial_steps=2,
     )
     ctx = section_context(paper, nominal, tmp / "out", samples_csv=True)
     section.run(ctx, cfg)
@@ -56,7 +55,8 @@ def test_recorded_flights_are_the_evaluated_samples(paper, recorded_run):
     samples = pd.read_csv(folder / "samples.csv")
     summary = pd.read_csv(folder / "summary.csv").set_index(["strategy", "wind_class"])
     first = cfg.wind_classes[0]
-    assert recorded.wind_class == first and list(recorded.flights) == ["lqr", "funnel"]
+    assert recorded.wind_class == first
+    assert list(recorded.flights) == ["open_loop", "lqr", "funnel"]
     scenario, n = paper.scenario, N_DRAWN
     plant = rollout.make_plant(scenario, cfg.n_substeps, cfg.axes)
     flights = section.linear_flights(
@@ -86,7 +86,7 @@ def test_recorded_flights_are_the_evaluated_samples(paper, recorded_run):
             summary.loc[(name, first), "adversarial_min_clearance"], rel=1e-5
         )
     for wind_class, hists in recorded.histograms.items():
-        assert list(hists) == ["lqr", "funnel", "funnel_check"]
+        assert list(hists) == ["open_loop", "lqr", "funnel", "funnel_check"]
         for name, (counts, edges) in hists.items():
             m = samples[(samples["strategy"] == name) & (samples["wind_class"] == wind_class)]
             expected = np.histogram(m["min_clearance_path"], bins=figures.HISTOGRAM_BINS)
@@ -105,6 +105,7 @@ def test_figures_redraw_from_the_folder_without_flying(paper, recorded_run, monk
     folder = recorded_run[0]
     drawn = {p.name: p.read_bytes() for p in (folder / "figures").iterdir()}
     assert set(drawn) == {
+        "flights_open_loop.png",
         "flights_lqr.png",
         "flights_funnel.png",
         "min_clearance.png",

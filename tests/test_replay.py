@@ -41,6 +41,7 @@ def flown(paper, nominal, tmp_path_factory):
         w_max=0.5,
         funnel_file=str(out / "funnel.npz"),
         funnel_samples=200,
+        figure_samples=3,  # as test_montecarlo_figures's run: the same compiled programs
         adversarial_starts=2,
         adversarial_steps=2,
     )
