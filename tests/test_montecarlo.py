@@ -322,6 +322,7 @@ def test_valid_funnel_holds_and_boundary_starts(setup, paper, nominal):
     assert float(m.ratio_max.max()) > 1.0
 
 
+@pytest.mark.slow  # 21 s; the search's gradient and replay checks stay
 def test_adversarial_beats_random_on_undersized_funnel(setup, paper, nominal):
     """A funnel shrunk so that random sampling rarely leaves it: gradient ascent does."""
     sc = setup["scenario"]

@@ -427,6 +427,7 @@ def test_a_task_hands_its_warnings_back(small, monkeypatch):
     assert messages.count("Solution may be inaccurate.") == 2  # once per flight
 
 
+@pytest.mark.slow  # 27 s of cvxpy flights; the batched-vs-cvxpy agreement test stays
 def test_receding_clearance_score_equals_the_cvxpy_flights(small):
     """The falsifier's black-box score of a receding variant (the batched solver) gives each
     wind's min path clearance as the cvxpy engine's closed loop flies it (1e-4 m)."""

@@ -80,6 +80,7 @@ def row(frame, strategy, wind_class):
     return frame.iloc[i]
 
 
+@pytest.mark.slow  # 27 s; the same comparison under wind stays in the default run
 def test_zero_wind_reproduces_cvxpy_closed_loop(paper, nominal, engine, tmp_path):
     cfg = mc_config(w_max=0.0, wind_classes=["constant"])
     _, summary, samples = run_section(paper, nominal, tmp_path, cfg)
