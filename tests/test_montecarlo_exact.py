@@ -166,7 +166,10 @@ CASES = [  # (strategy, wind class): classes held over intervals and over sub-st
 SLOW_CASES = [(*case, 2000) for case in CASES + [("lqr", "constant"), ("open_loop", "constant")]]
 
 
-@pytest.mark.parametrize("strategy,wind_class,n", [(*case, 512) for case in CASES])
+@pytest.mark.parametrize(  # lqr under interval-held wind: 2,000 flights under -m slow
+    "strategy,wind_class,n",
+    [(*case, 512) for case in CASES if case != ("lqr", "piecewise_interval")],
+)
 def test_exact_clearance_matches_the_dense_check(setup, nominal, strategy, wind_class, n):
     """Every flight, exactness "all": the kernel's clearance lies within the dense check's own
     resolution bound below the dense minimum and never above it, the verdicts agree; "verdicts"
