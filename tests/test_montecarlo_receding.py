@@ -168,6 +168,7 @@ def test_a_flight_does_not_depend_on_the_flights_before_it(small):
     assert last.statuses == fresh.statuses
 
 
+@pytest.mark.slow  # 20 s with a dask cluster; the pool and pickling tests stay
 def test_every_executor_gives_the_same_table(small, pool, dask_executor, tmp_path, monkeypatch):
     # tasks of 2 flights: 4 samples per class make two tasks per class, as 16 would at the
     # default 8, so each executor orders tasks within and across classes
