@@ -408,6 +408,27 @@ def phis(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return tuple(np.where(x <= 1.0, o, c) for o, c in zip(out, closed))
 
 
+def _substeps(
+    plant: Plant,
+    start: np.ndarray,
+    states: np.ndarray,
+    u_start: np.ndarray,
+    u_end: np.ndarray,
+    wind: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Of recorded flights (starts (n, 6), sub-step end states (n, N, S, 6), ramps (n, N, 3),
+    winds (n, N, P, 3)): every sub-step's start state (n, N, S, 6), the force at its ends
+    (n, N, S + 1, 3) and its wind on the plant's wind axes (n, N, S, 3)."""
+    S = states.shape[2]
+    nodes = np.concatenate([start[:, None], states[:, :-1, -1]], axis=1)  # (n, N, 6)
+    begin = np.concatenate([nodes[:, :, None], states[:, :, :-1]], axis=2)
+    frac = np.arange(S + 1) / S
+    ramp = u_start[:, :, None] + (u_end - u_start)[:, :, None] * frac[:, None]
+    mask = np.zeros(3)
+    mask[list(plant.wind_axes)] = 1.0
+    return begin, ramp, np.repeat(wind, S // wind.shape[2], axis=2) * mask
+
+
 def damped_segments(
     plant: Plant,
     start: np.ndarray,
@@ -420,16 +441,9 @@ def damped_segments(
     (n, N, S, 6), ramps (n, N, 3), winds (n, N, P, 3)) as rows (n N S, 3): its start p0, v0 and
     its forcing f(t) = f0 + f1 t = u(t) / m + g + a w; with the rate a and the length h."""
     form = damped_form(plant)
-    n, N, S, _ = states.shape
-    nodes = np.concatenate([start[:, None], states[:, :-1, -1]], axis=1)  # (n, N, 6)
-    begin = np.concatenate([nodes[:, :, None], states[:, :, :-1]], axis=2)  # (n, N, S, 6)
-    frac = np.arange(S + 1) / S
-    ramp = u_start[:, :, None] + (u_end - u_start)[:, :, None] * frac[:, None]  # (n, N, S+1, 3)
-    w = np.repeat(wind, S // wind.shape[2], axis=2)  # (n, N, S, 3)
-    mask = np.zeros(3)
-    mask[list(plant.wind_axes)] = 1.0
+    begin, ramp, w = _substeps(plant, start, states, u_start, u_end, wind)
     a, h, inv_mass = form["rate"], form["h"], form["inv_mass"]
-    f0 = inv_mass * ramp[:, :, :-1] + np.asarray(form["gravity"]) + a * w * mask
+    f0 = inv_mass * ramp[:, :, :-1] + np.asarray(form["gravity"]) + a * w
     f1 = inv_mass * (ramp[:, :, 1:] - ramp[:, :, :-1]) / h
 
     def rows(x):
@@ -488,16 +502,7 @@ def path_cubics(
     """The cubics of every sub-step's position (n, N, S, 3, 4) from recorded flights: the
     starts (n, 6), the sub-step end states (n, N, S, 6), the ramps (n, N, 3), winds (n, N, P, 3)."""
     form = polynomial_form(plant)
-    n, N, S, _ = states.shape
-    nodes = np.concatenate([start[:, None], states[:, :-1, -1]], axis=1)  # (n, N, 6)
-    begin = np.concatenate([nodes[:, :, None], states[:, :, :-1]], axis=2)  # (n, N, S, 6)
-    frac = np.arange(S + 1) / S
-    du = u_end - u_start
-    ramp = u_start[:, :, None] + du[:, :, None] * frac[:, None]  # (n, N, S + 1, 3)
-    w = np.repeat(wind, S // wind.shape[2], axis=2)  # (n, N, S, 3)
-    mask = np.zeros(3)
-    mask[list(plant.wind_axes)] = 1.0
-    w = w * mask
+    begin, ramp, w = _substeps(plant, start, states, u_start, u_end, wind)
     h = form["h"]
     a1 = h * begin[..., 3:] + form["wind1"] * w
     a2 = form["ramp2"] * ramp[:, :, :-1] + np.asarray(plant.zp) + form["wind2"] * w
