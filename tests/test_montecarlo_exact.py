@@ -166,6 +166,22 @@ CASES = [  # (strategy, wind class): classes held over intervals and over sub-st
 SLOW_CASES = [(*case, 2000) for case in CASES + [("lqr", "constant"), ("open_loop", "constant")]]
 
 
+def _agree_with_dense(plant, ref, policy, wind, eta0, dense, resolution):
+    """Exactness "all": each flight's clearance within its own dense-check resolution below the
+    dense minimum, never above, the same verdicts; "verdicts": the same verdicts and the
+    minimum over the flights at or below the dense one by at most the resolution of the flight
+    holding it. Returns both evaluations."""
+    every = _evaluate(plant, ref, policy, wind, eta0, "all")
+    gap = dense - every["min_clearance_path"]
+    assert gap.min() >= -1e-10 and np.all(gap <= resolution + 1e-10), (gap.min(), gap.max())
+    np.testing.assert_array_equal(every["collided"], dense < 0)
+    verdicts = _evaluate(plant, ref, policy, wind, eta0, "verdicts")
+    np.testing.assert_array_equal(verdicts["collided"], dense < 0)
+    below = dense.min() - verdicts["min_clearance_path"].min()
+    assert -1e-10 <= below <= resolution[np.argmin(every["min_clearance_path"])] + 1e-10
+    return every, verdicts
+
+
 @pytest.mark.parametrize(  # lqr under interval-held wind: 2,000 flights under -m slow
     "strategy,wind_class,n",
     [(*case, 512) for case in CASES if case != ("lqr", "piecewise_interval")],
@@ -186,17 +202,7 @@ def test_exact_clearance_matches_the_dense_check(setup, nominal, strategy, wind_
     # flights passing within millimetres of a sphere's centre, where the distance has a kink
     # and the bound is of first order: each flight is held to its own bound
     assert np.quantile(resolution, 0.98) < 1e-6
-    every = _evaluate(plant, ref, policy, wind, eta0, "all")
-    gap = dense - every["min_clearance_path"]
-    assert gap.min() >= -1e-10 and np.all(gap <= resolution + 1e-10), (gap.min(), gap.max())
-    np.testing.assert_array_equal(every["collided"], dense < 0)
-
-    verdicts = _evaluate(plant, ref, policy, wind, eta0, "verdicts")
-    np.testing.assert_array_equal(verdicts["collided"], dense < 0)
-    # the minimum over the flights: at or below the dense one by at most the resolution of the
-    # flight holding it
-    below = dense.min() - verdicts["min_clearance_path"].min()
-    assert -1e-10 <= below <= resolution[np.argmin(every["min_clearance_path"])] + 1e-10
+    every, verdicts = _agree_with_dense(plant, ref, policy, wind, eta0, dense, resolution)
     _, lower = rollout.fly_batch_bounded(plant, ref, policy, wind, eta0)
     sampled = rollout.fly_batch(plant, ref, policy, wind, eta0).min_clearance_path
     dip = np.asarray(sampled) - np.asarray(lower)  # the certified most the path dips below
@@ -433,14 +439,7 @@ def test_drag_exact_clearance_matches_the_dense_check(drag_setup, strategy, wind
     dense, resolution = dense_check(sc, nom.x, nom.u, gains, wind, eta0, sc.centers, sc.radii)
     assert np.quantile(resolution, 0.98) < 1e-6
     assert 0 < np.sum(dense < 0) < n  # some flights collide, some do not
-    every = _evaluate(plant, ref, policy, wind, eta0, "all")
-    gap = dense - every["min_clearance_path"]
-    assert gap.min() >= -1e-10 and np.all(gap <= resolution + 1e-10), (gap.min(), gap.max())
-    np.testing.assert_array_equal(every["collided"], dense < 0)
-    verdicts = _evaluate(plant, ref, policy, wind, eta0, "verdicts")
-    np.testing.assert_array_equal(verdicts["collided"], dense < 0)
-    below = dense.min() - verdicts["min_clearance_path"].min()
-    assert -1e-10 <= below <= resolution[np.argmin(every["min_clearance_path"])] + 1e-10
+    _agree_with_dense(plant, ref, policy, wind, eta0, dense, resolution)
     _, lower = rollout.fly_batch_bounded(plant, ref, policy, wind, eta0)
     sampled = np.asarray(rollout.fly_batch(plant, ref, policy, wind, eta0).min_clearance_path)
     assert np.all(np.asarray(lower) <= dense + 1e-10)  # the bound is a lower bound
