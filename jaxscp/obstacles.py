@@ -186,8 +186,9 @@ class Cylinder:
         inside, that of the nearer face. On the axis the horizontal part of `tie_break`
         (3,) stands in for the radial direction (+x if it has none)."""
         dx, dy, rho, dr, dz, up = self._parts(p, xp)
-        t = np.asarray(tie_break, dtype=float)[:2]
-        t = t / np.linalg.norm(t) if np.linalg.norm(t) > 0 else np.array([1.0, 0.0])
+        t = xp.asarray(tie_break, dtype=float)[:2]
+        tn = xp.linalg.norm(t)
+        t = xp.where(tn > 0, t / xp.where(tn > 0, tn, 1.0), xp.asarray([1.0, 0.0]))
         degenerate = self.no_normal(p, xp)
         safe = xp.where(degenerate, 1.0, rho)
         ex = xp.where(degenerate, t[0], dx / safe)
@@ -254,14 +255,15 @@ def tie_break_normal(direction: Any, tangent: Any, xp: ModuleType = np) -> Any:
     return d / xp.linalg.norm(d)
 
 
-def horizontal_tie_break(direction: tuple[float, float, float], tangent: np.ndarray) -> np.ndarray:
+def horizontal_tie_break(direction: Any, tangent: Any, xp: ModuleType = np) -> Any:
     """Unit horizontal push-out direction used where a reference point sits on a cylinder's
     axis: `tie_break_normal` of the horizontal parts of `direction` and the path tangent (+x if
     both vanish)."""
-    d, t = np.array([*direction[:2], 0.0]), np.append(np.asarray(tangent, float)[:2], 0.0)
-    if np.linalg.norm(d) == 0 and np.linalg.norm(t) == 0:
-        return np.array([1.0, 0.0, 0.0])
-    return tie_break_normal(tuple(d), t)
+    d = xp.asarray([direction[0], direction[1], 0.0], dtype=float)
+    t = xp.asarray(tangent, dtype=float) * xp.asarray([1.0, 1.0, 0.0])
+    none = (xp.linalg.norm(d) == 0) & (xp.linalg.norm(t) == 0)
+    safe = xp.where(none, xp.asarray([1.0, 0.0, 0.0]), d)  # keeps the unused branch finite
+    return xp.where(none, xp.asarray([1.0, 0.0, 0.0]), tie_break_normal(safe, t, xp))
 
 
 def separation(

@@ -4,10 +4,11 @@
 positions at the `points_per_interval` inner points, the boxes, the trust radius and the cost
 weights. `lower` linearises one subproblem of a `Segment` about a reference into a `Lowered`:
 the boundary conditions, every interval's affine term, the obstacle rows at every node and inner
-point (`obstacle_rows`, the one obstacle linearisation) and the walls. Both backends read it:
-`jaxscp.scp.ConvexSubproblem` builds its DPP cvxpy problem from a `Form` once and sets its
-Parameters from each `Lowered`; `jaxscp.batched.qp.node_layout` packs a `Lowered` into the
-batched solver's rows.
+point (`obstacle_rows` of the `grown_obstacles`: `linearize`, the one obstacle linearisation)
+and the walls. Both backends read it: `jaxscp.scp.ConvexSubproblem` builds its DPP cvxpy
+problem from a `Form` once and sets its Parameters from each `Lowered`;
+`jaxscp.batched.qp.node_layout` packs a `Lowered` into the batched solver's rows. The batched
+receding solver re-linearises inside its JAX loop with the same `linearize` in jax.numpy.
 
 The subproblem, over X (K, 6), U (K, 3), K = N + 1:
 
@@ -27,13 +28,21 @@ K + j N + i: inner time j of interval i), p = inner.A[j, :3] X_i + inner.B_minus
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from jaxscp.config import ConfigError, Scenario, ScpConfig
 from jaxscp.dynamics import NX, FohMap, foh_map, intra_interval_maps
-from jaxscp.obstacles import DEGENERATE, Cylinder, Sphere, horizontal_tie_break, tie_break_normal
+from jaxscp.obstacles import (
+    DEGENERATE,
+    Cylinder,
+    Obstacle,
+    Sphere,
+    horizontal_tie_break,
+    tie_break_normal,
+)
 
 if TYPE_CHECKING:
     from jaxscp.scp import Segment
@@ -79,10 +88,10 @@ class Form:
 class ObstacleRows:
     """Keep-out rows a . p >= b of every obstacle (J) at positions (n, 3)."""
 
-    a: np.ndarray  # (J, n, 3)
-    b: np.ndarray  # (J, n)
-    gap: np.ndarray  # (J, n), m, the positions' signed distance to each grown obstacle
-    tie_break: np.ndarray  # (J, n) bool, the position sits on a centre (axis): the normal is
+    a: Any  # (J, n, 3), numpy or jax arrays (`linearize`'s namespace)
+    b: Any  # (J, n)
+    gap: Any  # (J, n), m, the positions' signed distance to each grown obstacle
+    tie_break: Any  # (J, n) bool, the position sits on a centre (axis): the normal is
     # the tie-break direction, which depends on the segment's x_init
 
 
@@ -150,53 +159,74 @@ def form(scenario: Scenario, config: ScpConfig, n_intervals: int) -> Form:
     )
 
 
-def obstacle_rows(
-    scenario: Scenario, config: ScpConfig, p_ref: np.ndarray, margin: float, tangent: np.ndarray
-) -> ObstacleRows:
-    """The obstacle rows linearised about positions p_ref (n, 3): every obstacle grown by the
-    clearance buffer and `margin` (m) and seen from the state box's heights, its keep-out
-    half-space (signed distance) or the linearised barrier 1 - |p - c|^2 / R^2 <= 0 (spheres;
-    the signed-distance row at the centre, where the barrier's gradient vanishes). On a centre
-    (axis) the push-out direction is `tie_break_normal` (`horizontal_tie_break`) of the
-    configured direction and the path `tangent` (3,)."""
-    check_linearization(scenario, config)
-    tie = tie_break_normal(config.tie_break_direction, tangent)
-    radial = horizontal_tie_break(config.tie_break_direction, tangent)
+def grown_obstacles(scenario: Scenario, config: ScpConfig, margin: float) -> tuple[Obstacle, ...]:
+    """The obstacles the subproblem keeps out of: each grown by the clearance buffer and
+    `margin` (m) and seen from the state box's heights."""
     slab = (scenario.x_min[2], scenario.x_max[2])  # m, the heights the state box allows
-    rows = []
-    for obstacle in scenario.obstacles:
-        grown = obstacle.inflated(config.clearance_buffer).inflated(margin)
-        grown = grown.seen_from_slab(*slab)
-        on_centre = grown.no_normal(p_ref)
-        a, b = grown.halfspace(p_ref, radial if isinstance(grown, Cylinder) else tie)
-        if config.obstacle_linearization == "barrier":
-            a, b = _barrier_rows(grown, p_ref, a, b)
-        rows.append((a, b, grown.signed_distance(p_ref), on_centre))
-    J, n = len(rows), len(p_ref)
-    a_all, b_all, gap, on = zip(*rows) if rows else ((), (), (), ())
-    return ObstacleRows(
-        a=np.array(a_all).reshape(J, n, 3),
-        b=np.array(b_all).reshape(J, n),
-        gap=np.array(gap).reshape(J, n),
-        tie_break=np.array(on, dtype=bool).reshape(J, n),
+    return tuple(
+        o.inflated(config.clearance_buffer).inflated(margin).seen_from_slab(*slab)
+        for o in scenario.obstacles
     )
 
 
+def obstacle_rows(
+    scenario: Scenario, config: ScpConfig, p_ref: np.ndarray, margin: float, tangent: np.ndarray
+) -> ObstacleRows:
+    """The obstacle rows linearised about positions p_ref (n, 3), every obstacle grown by the
+    clearance buffer and `margin` (m) (`grown_obstacles`, `linearize`)."""
+    check_linearization(scenario, config)
+    grown = grown_obstacles(scenario, config, margin)
+    return linearize(
+        grown, config.obstacle_linearization, config.tie_break_direction, p_ref, tangent
+    )
+
+
+def linearize(
+    obstacles: tuple[Obstacle, ...],
+    linearization: str,
+    tie_break_direction: tuple[float, float, float],
+    p_ref: Any,
+    tangent: Any,
+    xp: ModuleType = np,
+) -> ObstacleRows:
+    """The one obstacle linearisation, in the array namespace `xp` (numpy for the cvxpy
+    engine and the batched tracking solver, jax.numpy inside the batched receding solver):
+    about positions p_ref (n, 3), each obstacle's keep-out half-space (signed distance) or
+    the linearised barrier 1 - |p - c|^2 / R^2 <= 0 (spheres; the signed-distance row at the
+    centre, where the barrier's gradient vanishes). On a centre (axis) the push-out direction
+    is `tie_break_normal` (`horizontal_tie_break`) of `tie_break_direction` and the path
+    `tangent` (3,)."""
+    tie = tie_break_normal(tie_break_direction, tangent, xp)
+    radial = horizontal_tie_break(tie_break_direction, tangent, xp)
+    rows = []
+    for obstacle in obstacles:
+        on_centre = obstacle.no_normal(p_ref, xp)
+        cylinder = isinstance(obstacle, Cylinder)
+        a, b = obstacle.halfspace(p_ref, radial if cylinder else tie, xp)
+        if linearization == "barrier":
+            a, b = _barrier_rows(obstacle, p_ref, a, b, xp)
+        rows.append((a, b, obstacle.signed_distance(p_ref, xp), on_centre))
+    J, n = len(rows), p_ref.shape[0]
+    if not rows:
+        empty = xp.zeros((0, n))
+        return ObstacleRows(a=xp.zeros((0, n, 3)), b=empty, gap=empty, tie_break=empty > 0)
+    a_all, b_all, gap, on = (xp.stack(v) for v in zip(*rows))
+    return ObstacleRows(a=a_all.reshape(J, n, 3), b=b_all, gap=gap, tie_break=on)
+
+
 def _barrier_rows(
-    sphere: Sphere, p_ref: np.ndarray, a_sd: np.ndarray, b_sd: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+    sphere: Sphere, p_ref: Any, a_sd: Any, b_sd: Any, xp: ModuleType = np
+) -> tuple[Any, Any]:
     """The rows of the barrier 1 - |p - c|^2 / R^2 <= 0 linearised about p_ref; at the centre,
     where its gradient vanishes, the signed-distance rows (a_sd, b_sd)."""
-    center, R = np.asarray(sphere.center), sphere.radius
+    center, R = xp.asarray(sphere.center), sphere.radius
     diff = p_ref - center
-    dist = np.linalg.norm(diff, axis=1)
+    dist = xp.linalg.norm(diff, axis=1)
     degenerate = dist < DEGENERATE * R
     g = 1.0 - dist**2 / R**2
     a = 2.0 * diff / R**2
-    b = g + np.sum(a * p_ref, axis=1)
-    a[degenerate] = a_sd[degenerate]
-    b[degenerate] = b_sd[degenerate]
-    return a, b
+    b = g + xp.sum(a * p_ref, axis=1)
+    return xp.where(degenerate[:, None], a_sd, a), xp.where(degenerate, b_sd, b)
 
 
 def lower(

@@ -14,8 +14,9 @@ import pytest
 
 from jaxscp.batched import receding as br
 from jaxscp.closed_loop import fly
-from jaxscp.metrics import flight_metrics
+from jaxscp.metrics import flight_metrics, sphere_arrays
 from jaxscp.montecarlo.tracking import expand_wind
+from jaxscp.obstacles import Cylinder, Sphere
 from jaxscp.scp import HalfSpace, ScpEngine, Segment
 from jaxscp.simulate import substep_maps
 from jaxscp.strategies.replanning import RecedingScp
@@ -33,13 +34,33 @@ VARIANTS = {
 }
 
 
-@pytest.fixture(scope="module")
-def small(paper):
-    """The paper scenario on 6 intervals of 4/3 s (the same 8 s flight), and its nominal."""
+PILLARS = (  # as studies/pillars.toml: a capped pillar, a sphere, an unbounded pillar
+    Cylinder(center=(-5.0, -0.8), radius=1.5, z_min=-3.0, z_max=3.0),
+    Sphere(center=(0.0, 0.3, 0.0), radius=1.2),
+    Cylinder(center=(5.0, 0.9), radius=1.6),
+)
+
+
+def _small(paper, obstacles=None):
+    """The paper scenario on 6 intervals of 4/3 s (the same 8 s flight), other obstacles where
+    given, and its nominal."""
     scenario = dataclasses.replace(paper.scenario, n_intervals=6, dt=8.0 / 6)
+    if obstacles is not None:
+        scenario = dataclasses.replace(scenario, obstacles=obstacles)
     result = ScpEngine(scenario, paper.scp).solve(nominal_segment(scenario))
     assert result.converged, result.message
     return scenario, paper.scp, result.trajectory
+
+
+@pytest.fixture(scope="module")
+def small(paper):
+    return _small(paper)
+
+
+@pytest.fixture(scope="module", params=["spheres", "pillars"])
+def small_any(request, paper, small):
+    """`small`, and `small` around the pillars."""
+    return _small(paper, obstacles=PILLARS) if request.param == "pillars" else small
 
 
 class Recorder:
@@ -88,12 +109,12 @@ def test_block_tridiagonal_factorisation_solves_the_dense_system(rng):
 
 
 @pytest.mark.parametrize("R", [6, 3])
-def test_stage_obstacle_rows_are_the_lowered_ones(small, rng, R):
-    """The stage form's obstacle rows (its own JAX linearisation) against the rows
-    `jaxscp.subproblem.lower` gives the cvxpy engine for the same remaining segment: nodes 1..R
-    and the inner points of intervals 0..R-1, with a WARC offset and an observed state off the
-    plan."""
-    scenario, scp, nominal = small
+def test_stage_obstacle_rows_are_the_lowered_ones(small_any, rng, R):
+    """The stage form's obstacle rows (`jaxscp.subproblem.linearize` in jax.numpy) against the
+    rows `jaxscp.subproblem.lower` gives the cvxpy engine (numpy) for the same remaining
+    segment: nodes 1..R and the inner points of intervals 0..R-1, with a WARC offset and an
+    observed state off the plan; spheres and pillars."""
+    scenario, scp, nominal = small_any
     plant = br.make_plant(scenario, scp, br.RecedingSettings(), warc=True)
     ref = np.column_stack([nominal.x, nominal.u]) + 0.1 * rng.normal(size=(7, 9))
     x_obs = np.asarray(scenario.x_init, float) + 0.2
@@ -177,10 +198,10 @@ def agreement(small, variant, wind):
             np.asarray(batched.u_start[i]),
             np.asarray(batched.u_end[i]),
             np.asarray(batched.path[i, :, :3]),
-            scenario.centers,
-            scenario.radii,
+            *sphere_arrays(scenario),
             np.asarray(scenario.x_final, float),
             scenario.dt,
+            scenario.cylinders,
         )
         # cvxpy reports an infeasible subproblem as a solver failure with Clarabel's status;
         # its only hard row a state can break is X_0's box, which the batched solver checks
@@ -228,6 +249,14 @@ def test_batched_receding_agrees_with_cvxpy(small, variant):
     scenario = small[0]
     wind = np.concatenate([winds(scenario, c, 2) for c in ("constant", "piecewise_interval")])
     check(agreement(small, variant, wind), len(wind))
+
+
+def test_batched_receding_agrees_with_cvxpy_around_pillars(paper):
+    """The plain variant around the pillars (cylinders through the plane): a flight in each of
+    two wind classes agrees."""
+    small = _small(paper, PILLARS)
+    wind = np.concatenate([winds(small[0], c, 1) for c in ("constant", "piecewise_interval")])
+    check(agreement(small, "receding_scp", wind), len(wind))
 
 
 def test_calm_air_batched_receding_finishes_at_the_goal(small):

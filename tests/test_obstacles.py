@@ -475,15 +475,25 @@ def test_points_on_a_centre_or_axis_take_the_tie_break(paper):
         assert rows.a[j, j] @ p[j] - rows.b[j, j] == pytest.approx(-1.0, abs=1e-12)
 
 
-def test_monte_carlo_refuses_receding_scp_on_pillars_before_any_work():
-    """Its closed loops (cvxpy metrics, the batched receding solver) read Scenario.centers:
-    refused in one line naming the strategies and the obstacle, at validation."""
-    from jaxscp.montecarlo import section
+def test_receding_strategies_fly_pillars_and_their_metrics_read_every_obstacle(pillar_plan):
+    """The Monte Carlo accepts the receding strategies on pillars (their rows are
+    `subproblem.linearize`'s, in both backends), and the receding sample metrics of a flight
+    through a pillar scenario are the hand formula's clearance over its path and nodes."""
+    from jaxscp.closed_loop import constant_wind, fly
+    from jaxscp.montecarlo import receding, section
+    from jaxscp.simulate import substep_maps
+    from jaxscp.strategies.feedback import OpenLoop
 
+    scenario, nominal = pillar_plan
     cfg = section.MonteCarloConfig(strategies=("lqr", "tracking_scp", "receding_scp_warc"))
-    with pytest.raises(ConfigError, match=r"receding_scp_warc .*obstacles\[0\] is a cyl") as err:
-        section.validate(cfg, pillar_scenario())
-    assert "\n" not in str(err.value)
-    section.validate(
-        dataclasses.replace(cfg, strategies=("lqr", "tracking_scp")), pillar_scenario()
+    section.validate(cfg, scenario)
+    maps = substep_maps(scenario, 4)
+    flight = fly(
+        OpenLoop(nominal=nominal), scenario, constant_wind(scenario, (0.0, -1.0, 0.0), 4), maps
     )
+    m, _ = receding.sample_metrics(scenario, [flight])
+    path_clear = independent_clearance(flight.path[:, :3]).min()
+    node_clear = independent_clearance(flight.x[:, :3]).min()
+    assert m["min_clearance_path"][0] == pytest.approx(path_clear, abs=1e-12)
+    assert m["min_clearance_node"][0] == pytest.approx(node_clear, abs=1e-12)
+    assert m["collided"][0] == (path_clear < 0) and path_clear < 0  # the wind pushes it in

@@ -53,9 +53,8 @@ import numpy as np
 from jaxscp.batched.qp import project_l1_ball
 from jaxscp.config import Scenario, ScpConfig
 from jaxscp.dynamics import NU, NX
-from jaxscp.obstacles import tie_break_normal
 from jaxscp.simulate import SubstepMaps, propagate_interval, saturate
-from jaxscp.subproblem import form
+from jaxscp.subproblem import form, grown_obstacles, linearize
 from jaxscp.trajectory import Trajectory
 
 NS = NX + NU  # entries per stage, s_i = (X_i, U_i)
@@ -107,14 +106,14 @@ class Plant:
     pinned: jax.Array  # (9,) bool, state components pinned by equal bounds
     x_final: jax.Array  # (6,)
     u_final: jax.Array  # (3,)
-    centers: jax.Array  # (J, 3)
-    radii: jax.Array  # (J,), m, inflated by the clearance buffer
-    tie_break: jax.Array  # (3,)
     wall_n: jax.Array  # (W, 3)
     wall_b: jax.Array  # (W,)
     rho: jax.Array  # (m_s,), per row of a stage
     warc: jax.Array  # (), 1.0: the WARC correction enters every remaining interval
     weights: dict  # w_trust, w_fuel, w_virtual, w_terminal, w_terminal_exact, w_slack, w_wall
+    obstacles: tuple = dataclasses.field(metadata=dict(static=True))  # `grown_obstacles`
+    linearization: str = dataclasses.field(metadata=dict(static=True))
+    tie_break_direction: tuple = dataclasses.field(metadata=dict(static=True))
     trust_radius: float = dataclasses.field(metadata=dict(static=True))
     fix_u_final: bool = dataclasses.field(metadata=dict(static=True))
     hard_terminal: bool = dataclasses.field(metadata=dict(static=True))
@@ -148,8 +147,12 @@ def make_plant(
     s = scenario
     if s.thrust_min is not None or s.thrust_max is not None or s.tilt_max_deg is not None:
         raise NotImplementedError("batched receding solver: no thrust or tilt constraints")
-    if config.obstacle_linearization != "signed_distance":
-        raise NotImplementedError("batched receding solver: signed-distance obstacle rows only")
+    if config.obstacle_linearization != "signed_distance":  # the barrier's rows leave some
+        # subproblems unsolved within the rounds (the cvxpy backend solves them)
+        raise NotImplementedError(
+            "scp.obstacle_linearization: the batched receding solver has 'signed_distance' "
+            "rows only (montecarlo.receding_backend = 'cvxpy' flies the barrier)"
+        )
     if terminal not in ("hard", "exact"):
         raise ValueError(f"terminal: must be 'hard' or 'exact', got {terminal!r}")
     if s.u_final is None:
@@ -188,9 +191,6 @@ def make_plant(
         pinned=f(pinned),
         x_final=f(np.asarray(s.x_final, float)),
         u_final=f(np.asarray(s.u_final, float)),
-        centers=f(np.asarray(s.centers, float)).reshape(J, 3),
-        radii=f(np.asarray(s.radii, float) + c.clearance_buffer).reshape(J),
-        tie_break=f(np.asarray(c.tie_break_direction, float)),
         wall_n=f(wall_n.reshape(W, 3)),
         wall_b=f(wall_b.reshape(W)),
         rho=f(rho),
@@ -206,6 +206,9 @@ def make_plant(
                 "w_wall",
             )
         },
+        obstacles=grown_obstacles(s, c, 0.0),
+        linearization=c.obstacle_linearization,
+        tie_break_direction=tuple(float(v) for v in c.tie_break_direction),
         trust_radius=fm.trust_radius,
         fix_u_final=True,
         hard_terminal=terminal == "hard",
@@ -311,23 +314,13 @@ class Stages:
     term_on: jax.Array  # (K,), 1.0 on stage R
 
 
-def _unit_normals(plant: Plant, p_ref: jax.Array, tangent: jax.Array) -> jax.Array:
-    """Push-out normals (J, n, 3) of the spheres at positions p_ref (n, 3), the tie-break of
-    `jaxscp.obstacles.tie_break_normal` where a position sits on a centre."""
-    d = tie_break_normal(plant.tie_break, tangent, jnp)
-    diff = p_ref[None] - plant.centers[:, None]
-    dist = jnp.linalg.norm(diff, axis=-1, keepdims=True)
-    degenerate = dist < 1e-9 * plant.radii[:, None, None]
-    return jnp.where(degenerate, d, diff / jnp.where(degenerate, 1.0, dist))
-
-
 def build_stages(
     plant: Plant, ref: jax.Array, R: jax.Array, x_obs: jax.Array, z_off: jax.Array
 ) -> Stages:
     """The subproblem linearised about the reference (K, 9) over R remaining intervals from
     x_obs, the first force ref[0, 6:], z_off (6,) added to every interval's affine term."""
     K = ref.shape[0]
-    Pn, J, W = plant.iA.shape[0], plant.centers.shape[0], plant.wall_n.shape[0]
+    Pn, J, W = plant.iA.shape[0], len(plant.obstacles), plant.wall_n.shape[0]
     lay = _layout(J, Pn, W)
     m = lay["m"].stop
     i = jnp.arange(K)
@@ -385,10 +378,16 @@ def build_stages(
     )  # (P, K, 3)
     p_all = jnp.concatenate([x_r[None, :, :3], p_in])  # (1 + P, K, 3)
     tangent = plant.x_final[:3] - x_obs[:3]
-    normal = _unit_normals(plant, p_all.reshape(-1, 3), tangent).reshape(J, 1 + Pn, K, 3)
-    a = normal / plant.radii[:, None, None, None]  # (J, 1 + P, K, 3)
-    b = 1.0 + jnp.einsum("jpka,ja->jpk", normal, plant.centers) / plant.radii[:, None, None]
-    b = b - jnp.concatenate(
+    lin = linearize(
+        plant.obstacles,
+        plant.linearization,
+        plant.tie_break_direction,
+        p_all.reshape(-1, 3),
+        tangent,
+        jnp,
+    )
+    a = lin.a.reshape(J, 1 + Pn, K, 3)
+    b = lin.b.reshape(J, 1 + Pn, K) - jnp.concatenate(
         [jnp.zeros((J, 1, K)), jnp.einsum("jpka,pza->jpk", a[:, 1:], off)], axis=1
     )
     node_on = inner.astype(float)
@@ -490,7 +489,7 @@ def _prev(a: jax.Array) -> jax.Array:
 def _assemble(plant: Plant, st: Stages, h: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Blocks of P + A' diag(h) A: the rows that couple entries (dynamics, obstacles, walls)
     contracted, the unit rows (fuel, trust, box, goal) added on the diagonal."""
-    lay = _layout(plant.centers.shape[0], plant.iA.shape[0], plant.wall_n.shape[0])
+    lay = _layout(len(plant.obstacles), plant.iA.shape[0], plant.wall_n.shape[0])
     coupled = np.r_[lay["dyn"], lay["obs"], lay["wall"]]
     G0, G1, hc = st.G0[:, coupled], st.G1[:, coupled], h[:, coupled, None]
     D = jnp.einsum("kmn,kmo->kno", G0 * hc, G0)
@@ -514,7 +513,7 @@ def _dirichlet(st: Stages, D: jax.Array, E: jax.Array) -> tuple[jax.Array, jax.A
 
 
 def _blocks(plant: Plant, v: jax.Array) -> dict[str, jax.Array]:
-    J, Pn, W = plant.centers.shape[0], plant.iA.shape[0], plant.wall_n.shape[0]
+    J, Pn, W = len(plant.obstacles), plant.iA.shape[0], plant.wall_n.shape[0]
     return {k: v[..., s] for k, s in _layout(J, Pn, W).items() if k != "m"}
 
 
@@ -620,7 +619,7 @@ def _model(plant: Plant, st: Stages, x: jax.Array, y: jax.Array, s: RecedingSett
     uh = f / fn
     h_fuel = w["w_fuel"] * (jnp.eye(NU) - uh[:, :, None] * uh[:, None, :]) / fn[:, :, None]
     h_fuel = h_fuel * st.fuel_on[:, None, None]
-    lay = _layout(plant.centers.shape[0], plant.iA.shape[0], plant.wall_n.shape[0])
+    lay = _layout(len(plant.obstacles), plant.iA.shape[0], plant.wall_n.shape[0])
     wt = jnp.einsum("ka,kan->kn", face, st.G0[:, lay["trust"]])
     extra = sig * t_on[:, None, None] * wt[:, :, None] * wt[:, None, :]
     extra = extra.at[:, NX:, NX:].add(h_fuel)  # fuel rows are U_i itself

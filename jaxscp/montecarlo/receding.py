@@ -46,7 +46,7 @@ from jaxscp.batched.receding import OK, STATUSES, RecedingSettings, batched_rece
 from jaxscp.closed_loop import Flight, fly
 from jaxscp.config import Scenario, ScpConfig
 from jaxscp.executor import Executor
-from jaxscp.metrics import flight_metrics
+from jaxscp.metrics import flight_metrics, sphere_arrays
 from jaxscp.montecarlo.tracking import expand_wind
 from jaxscp.scp import HalfSpace, ScpEngine
 from jaxscp.simulate import SubstepMaps, substep_maps
@@ -124,10 +124,20 @@ def fly_receding(
     return fly(strategy, engine.scenario, wind, maps)
 
 
-@partial(jax.jit, static_argnames=("dt",))
-def _metrics(x, u_start, u_end, path, centers, radii, x_final, dt: float):
-    return jax.vmap(flight_metrics, in_axes=(0, 0, 0, 0, None, None, None, None))(
-        x, u_start, u_end, path, centers, radii, x_final, dt
+@partial(jax.jit, static_argnames=("dt", "cylinders"))
+def _metrics(x, u_start, u_end, path, centers, radii, x_final, dt: float, cylinders=()):
+    return jax.vmap(
+        partial(flight_metrics, cylinders=cylinders), in_axes=(0, 0, 0, 0, None, None, None, None)
+    )(x, u_start, u_end, path, centers, radii, x_final, dt)
+
+
+def _obstacles(scenario: Scenario) -> dict:
+    """The scenario's obstacles as `_metrics` reads them: sphere arrays, the cylinders."""
+    centers, radii = sphere_arrays(scenario)
+    return dict(
+        centers=jnp.asarray(centers, dtype=jnp.float64),
+        radii=jnp.asarray(radii, dtype=jnp.float64),
+        cylinders=scenario.cylinders,
     )
 
 
@@ -145,10 +155,9 @@ def sample_metrics(
         jnp.asarray(u_start, dtype=jnp.float64),
         jnp.asarray(u_end, dtype=jnp.float64),
         jnp.asarray(path, dtype=jnp.float64),
-        jnp.asarray(scenario.centers, dtype=jnp.float64),
-        jnp.asarray(scenario.radii, dtype=jnp.float64),
-        jnp.asarray(scenario.x_final, dtype=jnp.float64),
-        float(scenario.dt),
+        x_final=jnp.asarray(scenario.x_final, dtype=jnp.float64),
+        dt=float(scenario.dt),
+        **_obstacles(scenario),
     )
     out = {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
     n = len(flights)
@@ -343,10 +352,9 @@ def _flight_metrics(scenario: Scenario, flights):
         flights.u_start,
         flights.u_end,
         flights.path[..., :3],
-        jnp.asarray(scenario.centers, dtype=jnp.float64),
-        jnp.asarray(scenario.radii, dtype=jnp.float64),
-        jnp.asarray(scenario.x_final, dtype=jnp.float64),
-        float(scenario.dt),
+        x_final=jnp.asarray(scenario.x_final, dtype=jnp.float64),
+        dt=float(scenario.dt),
+        **_obstacles(scenario),
     )
 
 

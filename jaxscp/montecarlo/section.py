@@ -61,7 +61,6 @@ from jaxscp.evaluation import fly_pieces
 from jaxscp.executor import check_address, open_executor
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import adversarial, compare, figures, receding, rollout, stats, tracking
-from jaxscp.obstacles import Sphere
 from jaxscp.registry import TRACKING_HORIZON, TRACKING_MARGIN
 from jaxscp.scp import HalfSpace
 from jaxscp.trajectory import Trajectory
@@ -287,13 +286,6 @@ def validate(cfg: MonteCarloConfig, scenario: Scenario) -> None:
     if cfg.receding_strategies and not jax.config.jax_enable_x64:
         raise ConfigError(
             "montecarlo.strategies: receding_scp needs jax_enable_x64 (float64, set by the CLI)"
-        )
-    cylinders = [j for j, o in enumerate(scenario.obstacles) if not isinstance(o, Sphere)]
-    if cfg.receding_strategies and cylinders:
-        raise ConfigError(
-            f"montecarlo.strategies: the Monte Carlo flies {', '.join(cfg.receding_strategies)} "
-            f"with sphere obstacles only (its receding closed loops read Scenario.centers), but "
-            f"scenario.obstacles[{cylinders[0]}] is a cylinder"
         )
 
 
