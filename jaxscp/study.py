@@ -150,7 +150,7 @@ def study_from_mapping(data: Mapping[str, Any], source: Path | None = None) -> S
                 table = _with_wind(table, wind, key)
             module = section_module(key)
             cfg = from_mapping(module.CONFIG, table, key)
-            module.validate(cfg, scenario)
+            module.validate(cfg, scenario, scp)
             sections[key] = cfg
     return Study(
         name=name, scenario=scenario, scp=scp, lqr=lqr, wind=wind, sections=sections, source=source

@@ -363,6 +363,27 @@ def test_bad_settings(change, message):
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.parametrize(
+    "scenario_change,scp_change,message",
+    [
+        (dict(thrust_max=15.0), {}, "scenario.thrust_max: the batched receding solver"),
+        ({}, dict(obstacle_linearization="barrier"), "scp.obstacle_linearization: the batched"),
+    ],
+)
+def test_what_the_batched_receding_solver_cannot_fly_is_refused_at_loading(
+    paper, scenario_change, scp_change, message
+):
+    """Refused by the study's validation, in one line naming the field, before any work; the
+    cvxpy backend takes the same study."""
+    scenario = dataclasses.replace(paper.scenario, **scenario_change)
+    scp = dataclasses.replace(paper.scp, **scp_change)
+    with pytest.raises(ConfigError, match=message) as err:
+        section.validate(mc_config(receding_backend="batched"), scenario, scp)
+    assert "\n" not in str(err.value) and "receding_backend = 'cvxpy'" in str(err.value)
+    section.validate(mc_config(receding_backend="cvxpy"), scenario, scp)
+    section.validate(mc_config(strategies=["lqr"]), scenario, scp)
+
+
 def test_settings_that_are_fine():
     # without receding_scp, receding_samples is not held against samples
     mc_config(strategies=["lqr"], receding_samples=5000)

@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxscp.batched.qp import project_l1_ball
-from jaxscp.config import Scenario, ScpConfig
+from jaxscp.config import ConfigError, Scenario, ScpConfig
 from jaxscp.dynamics import NU, NX
 from jaxscp.simulate import SubstepMaps, propagate_interval, saturate
 from jaxscp.subproblem import form, grown_obstacles, linearize
@@ -135,6 +135,25 @@ def _layout(J: int, P: int, W: int) -> dict[str, slice]:
     return out
 
 
+def check_supported(scenario: Scenario, config: ScpConfig) -> None:
+    """ConfigError (one line, naming the field) for what the batched receding solver does not
+    solve; `montecarlo.receding_backend = 'cvxpy'` flies every receding case."""
+    hint = "(montecarlo.receding_backend = 'cvxpy' flies it)"
+    for field in ("thrust_min", "thrust_max", "tilt_max_deg"):
+        if getattr(scenario, field) is not None:
+            raise ConfigError(
+                f"scenario.{field}: the batched receding solver has no {field} bound {hint}"
+            )
+    if config.obstacle_linearization != "signed_distance":  # the barrier's rows leave some
+        # subproblems unsolved within the rounds
+        raise ConfigError(
+            f"scp.obstacle_linearization: the batched receding solver has 'signed_distance' "
+            f"rows only {hint}"
+        )
+    if scenario.u_final is None:
+        raise ConfigError(f"scenario.u_final: the batched receding solver needs it fixed {hint}")
+
+
 def make_plant(
     scenario: Scenario,
     config: ScpConfig,
@@ -145,18 +164,9 @@ def make_plant(
 ) -> Plant:
     """The shared data of a receding variant (walls: `jaxscp.scp.HalfSpace`s)."""
     s = scenario
-    if s.thrust_min is not None or s.thrust_max is not None or s.tilt_max_deg is not None:
-        raise NotImplementedError("batched receding solver: no thrust or tilt constraints")
-    if config.obstacle_linearization != "signed_distance":  # the barrier's rows leave some
-        # subproblems unsolved within the rounds (the cvxpy backend solves them)
-        raise NotImplementedError(
-            "scp.obstacle_linearization: the batched receding solver has 'signed_distance' "
-            "rows only (montecarlo.receding_backend = 'cvxpy' flies the barrier)"
-        )
+    check_supported(s, config)
     if terminal not in ("hard", "exact"):
         raise ValueError(f"terminal: must be 'hard' or 'exact', got {terminal!r}")
-    if s.u_final is None:
-        raise NotImplementedError("batched receding solver: needs a fixed final force")
     fm = form(s, config, s.n_intervals)
     Pn, intra = len(fm.taus), fm.inner
     # One inert wall row when there is none: every variant shares one compiled program.

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from cvxpy.reductions.solvers.defines import INSTALLED_SOLVERS  # probed once, at import
 
-from jaxscp.config import ConfigError, Scenario
+from jaxscp.config import ConfigError, Scenario, ScpConfig
 from jaxscp.funnel.plots import funnel_figures
 from jaxscp.funnel.synthesis import FunnelConfig, propagate_nominal, synthesize
 from jaxscp.funnel.thesis_variant import thesis_funnel
@@ -19,8 +19,9 @@ log = logging.getLogger("jaxscp")
 CONFIG = FunnelConfig
 
 
-def validate(cfg: FunnelConfig, scenario: Scenario) -> None:
-    """Cross-checks before any work: solver installed, initial set clear of the obstacles."""
+def validate(cfg: FunnelConfig, scenario: Scenario, scp: ScpConfig | None = None) -> None:
+    """Cross-checks before any work: solver installed, initial set clear of the obstacles
+    (`scp`, the study's SCP settings, as every section's `validate` takes them)."""
     if cfg.solver not in INSTALLED_SOLVERS:
         raise ConfigError(f"funnel.solver: {cfg.solver} is not installed (or not licensed)")
     reach = np.sqrt(3.0) * cfg.init_pos_radius

@@ -56,7 +56,7 @@ import numpy as np
 import pandas as pd
 
 from jaxscp import registry
-from jaxscp.config import W_MAX_LIMIT, ConfigError, Scenario, wind_directions
+from jaxscp.config import W_MAX_LIMIT, ConfigError, Scenario, ScpConfig, wind_directions
 from jaxscp.evaluation import fly_pieces
 from jaxscp.executor import check_address, open_executor
 from jaxscp.lqr import tracking_gains
@@ -260,8 +260,9 @@ def physical_memory() -> int | None:
         return None
 
 
-def validate(cfg: MonteCarloConfig, scenario: Scenario) -> None:
-    """Cross-checks against the scenario and this machine before any work."""
+def validate(cfg: MonteCarloConfig, scenario: Scenario, scp: ScpConfig | None = None) -> None:
+    """Cross-checks against the scenario, the SCP settings (where given) and this machine
+    before any work."""
     need, have = memory_estimate(cfg), physical_memory()
     if have is not None and need > have / 2:
         raise ConfigError(
@@ -287,6 +288,10 @@ def validate(cfg: MonteCarloConfig, scenario: Scenario) -> None:
         raise ConfigError(
             "montecarlo.strategies: receding_scp needs jax_enable_x64 (float64, set by the CLI)"
         )
+    if cfg.receding_strategies and cfg.receding_backend == "batched" and scp is not None:
+        from jaxscp.batched.receding import check_supported
+
+        check_supported(scenario, scp)
 
 
 def _scheduler(cfg: MonteCarloConfig, options) -> str:

@@ -12,7 +12,7 @@ import pandas as pd
 
 from jaxscp import registry
 from jaxscp.closed_loop import Flight, Strategy, constant_wind, fly
-from jaxscp.config import ConfigError, Scenario
+from jaxscp.config import ConfigError, Scenario, ScpConfig
 from jaxscp.lqr import tracking_gains
 from jaxscp.registry import TRACKING_HORIZON, TRACKING_MARGIN
 from jaxscp.scp import HalfSpace, ScpEngine
@@ -66,7 +66,9 @@ class StrategiesConfig:
 CONFIG = StrategiesConfig
 
 
-def validate(cfg: StrategiesConfig, scenario: Scenario) -> None:
+def validate(cfg: StrategiesConfig, scenario: Scenario, scp: ScpConfig | None = None) -> None:
+    """Cross-checks before any work (`scp`, the study's SCP settings, as every section's
+    `validate` takes them)."""
     if cfg.tracking_horizon > scenario.n_intervals:
         raise ConfigError(
             f"strategies.tracking_horizon: {cfg.tracking_horizon} exceeds the "
