@@ -43,7 +43,7 @@ import numpy as np
 import pandas as pd
 
 from jaxscp import registry
-from jaxscp.config import ConfigError, Scenario, wind_directions
+from jaxscp.config import ConfigError, Scenario, ScpConfig, wind_directions
 from jaxscp.lqr import tracking_gains
 from jaxscp.montecarlo import importance, rollout, stats, stream
 from jaxscp.montecarlo.section import certificate_covers, named_key
@@ -196,8 +196,9 @@ class RareEventsConfig:
 CONFIG = RareEventsConfig
 
 
-def validate(cfg: RareEventsConfig, scenario: Scenario) -> None:
-    """Cross-checks against the scenario before any work."""
+def validate(cfg: RareEventsConfig, scenario: Scenario, scp: ScpConfig | None = None) -> None:
+    """Cross-checks against the scenario before any work (`scp`, the study's SCP settings, as
+    every section's `validate` takes them)."""
     if not jax.config.jax_enable_x64:
         raise ConfigError("rare_events: needs jax_enable_x64 (float64, set by the CLI)")
     if cfg.funnel_file is not None:
