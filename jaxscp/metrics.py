@@ -1,11 +1,18 @@
 """Flight metrics, one set of formulas for two array namespaces: jax.numpy (`flight_metrics`,
 jitted, for one flight and vmapped batches alike) and numpy (`plan_metrics`, one planned
-trajectory on the host, without importing JAX or compiling anything)."""
+trajectory on the host, without importing JAX or compiling anything).
+
+The formulas read vectors per axis (`axes`): a force ramp's norms (`ramp_norms`), squared
+distances to sphere centres and the gaps they give (`squared_distances`, `sphere_gaps`),
+cylinder gaps, penetration. The whole-flight metrics here apply them to recorded arrays; the
+Monte Carlo kernel (`jaxscp.montecarlo.rollout`) applies the same functions to its per-axis
+states as it streams a flight through its scan, keeping running minima of squared distances."""
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Sequence
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
@@ -27,17 +34,73 @@ GL_WEIGHTS = _GL_W / 2.0
 # `xp` below is the array namespace: numpy on the host, jax.numpy in traced code.
 
 
+def axes(a: Any) -> tuple[Any, Any, Any]:
+    """The three components of vectors a (..., 3), as the per-axis form the formulas below
+    read (the Monte Carlo kernel carries its states that way)."""
+    return a[..., 0], a[..., 1], a[..., 2]
+
+
+def squared_norm(v: Sequence[Any]) -> Any:
+    """|v|^2 of vectors v given per axis."""
+    return v[0] ** 2 + v[1] ** 2 + v[2] ** 2
+
+
+def ramp_norms(us: Sequence[Any], ue: Sequence[Any], xp: ModuleType = np) -> tuple[Any, Any, Any]:
+    """Of the linear force ramp us -> ue (per axis) over an interval: ||us||, ||ue|| and the
+    mean of ||u(s)|| over s in [0, 1] by 8-point Gauss-Legendre (through
+    ||us + s du||^2 = a + s (2 b + s c), du = ue - us)."""
+    du = [ue[i] - us[i] for i in range(3)]
+    qa = squared_norm(us)
+    qb = us[0] * du[0] + us[1] * du[1] + us[2] * du[2]
+    qc = du[0] ** 2 + du[1] ** 2 + du[2] ** 2
+    norm_start = xp.sqrt(qa)
+    norm_end = xp.sqrt(xp.maximum(qa + 2.0 * qb + qc, 0.0))
+    mean = sum(
+        float(wg) * xp.sqrt(xp.maximum(qa + float(sg) * (2.0 * qb + float(sg) * qc), 0.0))
+        for sg, wg in zip(GL_NODES, GL_WEIGHTS)
+    )
+    return norm_start, norm_end, mean
+
+
 def fuel(u_start: Any, xp: ModuleType = np) -> Any:
     """The thesis's fuel sum_{k<N} ||u_k||_2 (N), u_start (N, 3)."""
-    return xp.sum(xp.linalg.norm(u_start, axis=-1), axis=-1)
+    return xp.sum(xp.sqrt(squared_norm(axes(u_start))), axis=-1)
 
 
 def fuel_integral(u_start: Any, u_end: Any, dt: float, xp: ModuleType = np) -> Any:
     """int_0^tf ||u(t)||_2 dt (N s) for controls ramping from u_start to u_end in each interval."""
-    s = xp.asarray(GL_NODES)[:, None, None]
-    u = u_start[..., None, :, :] * (1 - s) + u_end[..., None, :, :] * s  # (..., 8, N, 3)
-    norms = xp.linalg.norm(u, axis=-1)
-    return dt * xp.sum(xp.asarray(GL_WEIGHTS)[:, None] * norms, axis=(-2, -1))
+    return dt * xp.sum(ramp_norms(axes(u_start), axes(u_end), xp)[2], axis=-1)
+
+
+def squared_distances(p: Sequence[Any], centers: Any) -> list[Any]:
+    """|p - c_j|^2 (m^2) of positions p (per axis, arrays of one shape) to each sphere centre
+    c_j of centers (J, 3)."""
+    return [sum((p[i] - c[i]) ** 2 for i in range(3)) for c in centers]
+
+
+def sphere_gaps(d2: Sequence[Any], radii: Any, xp: ModuleType = np) -> list[Any]:
+    """Signed distances (m) to the spheres' surfaces from squared centre distances d2 (one
+    array per sphere, `squared_distances`; a minimum of them gives the minimum gap)."""
+    return [xp.sqrt(d) - radii[j] for j, d in enumerate(d2)]
+
+
+def cylinder_gaps(p: Sequence[Any], cylinders: tuple[Cylinder, ...], xp: ModuleType = np) -> list:
+    """Signed distances (m) of positions p (per axis) to each cylinder."""
+    if not cylinders:
+        return []
+    points = xp.stack(xp.broadcast_arrays(*p), axis=-1)
+    return [cylinder.signed_distance(points, xp) for cylinder in cylinders]
+
+
+def penetration(gap: Any, xp: ModuleType = np) -> Any:
+    """max(0, -gap) (m): how deep a point lies inside an obstacle."""
+    return xp.maximum(0.0, -gap)
+
+
+def _gaps(p: Any, centers: Any, radii: Any, xp: ModuleType, cylinders: tuple) -> list[Any]:
+    """Per obstacle (spheres, then cylinders) the signed distances of positions p (..., 3)."""
+    p = axes(p)
+    return sphere_gaps(squared_distances(p, centers), radii, xp) + cylinder_gaps(p, cylinders, xp)
 
 
 def clearance(
@@ -45,13 +108,8 @@ def clearance(
 ) -> Any:
     """Signed distance (m) to the nearest obstacle surface, p (..., 3) -> (...): the spheres
     (centres (J, 3), radii (J,)), then the cylinders."""
-    if centers.shape[0] == 0:
-        d = xp.full(p.shape[:-1], xp.inf)
-    else:
-        d = xp.min(xp.linalg.norm(p[..., None, :] - centers, axis=-1) - radii, axis=-1)
-    for cylinder in cylinders:
-        d = xp.minimum(d, cylinder.signed_distance(p, xp))
-    return d
+    gaps = _gaps(p, centers, radii, xp, cylinders)
+    return functools.reduce(xp.minimum, gaps) if gaps else xp.full(p.shape[:-1], xp.inf)
 
 
 def node_violation(
@@ -59,13 +117,9 @@ def node_violation(
 ) -> Any:
     """The thesis's sum_k sum_j max(0, -sd_j(p_k)) (m), p (K, 3): for a sphere
     max(0, R_j - ||p_k - c_j||); the spheres, then the cylinders."""
-    if centers.shape[0] == 0:
-        total = xp.zeros(p.shape[:-2])
-    else:
-        d = xp.linalg.norm(p[..., None, :] - centers, axis=-1) - radii
-        total = xp.sum(xp.maximum(0.0, -d), axis=(-2, -1))
-    for cylinder in cylinders:
-        total = total + xp.sum(xp.maximum(0.0, -cylinder.signed_distance(p, xp)), axis=-1)
+    total = xp.zeros(p.shape[:-2])
+    for gap in _gaps(p, centers, radii, xp, cylinders):
+        total = total + xp.sum(penetration(gap, xp), axis=-1)
     return total
 
 
@@ -106,16 +160,16 @@ def _metrics(
     node_clear = xp.min(clearance(p, centers, radii, xp, cylinders), axis=-1)
     path_clear = clearance(path, centers, radii, xp, cylinders)
     path_clear = xp.minimum(xp.min(path_clear, axis=-1), node_clear)
-    thrust = xp.maximum(xp.linalg.norm(u_start, axis=-1), xp.linalg.norm(u_end, axis=-1))
+    norm_start, norm_end, mean = ramp_norms(axes(u_start), axes(u_end), xp)
     return FlightMetrics(
-        fuel=fuel(u_start, xp),
-        fuel_integral=fuel_integral(u_start, u_end, dt, xp),
+        fuel=xp.sum(norm_start, axis=-1),
+        fuel_integral=dt * xp.sum(mean, axis=-1),
         node_violation=node_violation(p, centers, radii, xp, cylinders),
         min_clearance_node=node_clear,
         min_clearance_path=path_clear,
         collided=path_clear < 0,
         terminal_error=xp.linalg.norm(x[..., -1, :] - x_final, axis=-1),
-        max_thrust=xp.max(thrust, axis=-1),
+        max_thrust=xp.max(xp.maximum(norm_start, norm_end), axis=-1),
     )
 
 

@@ -39,7 +39,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxscp.config import ConfigError, Scenario
-from jaxscp.metrics import GL_NODES, GL_WEIGHTS, sphere_arrays
+from jaxscp.metrics import (
+    cylinder_gaps,
+    penetration,
+    ramp_norms,
+    sphere_arrays,
+    sphere_gaps,
+    squared_distances,
+)
 from jaxscp.montecarlo import exact as exact_clearance
 from jaxscp.montecarlo.exact import no_exact_cylinders
 from jaxscp.obstacles import Cylinder
@@ -250,18 +257,6 @@ def _ramp(
     return us, ue, sat_a | sat_b
 
 
-def _dist2(p: Scalars, ref: Reference) -> list[jax.Array]:
-    return [sum((p[i] - c[i]) ** 2 for i in range(3)) for c in ref.centers]
-
-
-def _gaps(p: Scalars, ref: Reference) -> list[jax.Array]:
-    """Signed distances (m) of positions p (per axis) to each cylinder."""
-    if not ref.cylinders:
-        return []
-    points = jnp.stack(jnp.broadcast_arrays(*p), axis=-1)
-    return [cylinder.signed_distance(points, jnp) for cylinder in ref.cylinders]
-
-
 def _ratio(q_inv: jax.Array, c: jax.Array, eta: Scalars) -> jax.Array:
     diag = sum(q_inv[a, a] * eta[a] ** 2 for a in range(6))
     off = sum(q_inv[a, b] * eta[a] * eta[b] for a in range(6) for b in range(a + 1, 6))
@@ -439,7 +434,7 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
     co = _coefficients(plant, wind.shape[1])
     x0 = tuple(ref.x_nom[0, i] + eta0[i] for i in range(6))
     zero = jnp.zeros(b, dtype)
-    d0 = _dist2(x0[:3], ref)
+    d0 = squared_distances(x0[:3], ref.centers)
     carry0 = dict(
         x=x0,
         fuel=zero,
@@ -451,7 +446,7 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
         ratio_later=jnp.full(b, -jnp.inf, dtype) if with_ratio else zero,
     )
     carry0["path_d2"] = tuple(d0)
-    g0 = _gaps(x0[:3], ref)
+    g0 = cylinder_gaps(x0[:3], ref.cylinders, jnp)
     if C:
         carry0.update(path_gap=tuple(g0), node_gap=tuple(g0))
     if stepped:
@@ -471,15 +466,15 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
         eta = tuple(x[i] - x_nom[i] for i in range(6))
         out = dict(carry)
         if not refine:
-            d2 = _dist2(x[:3], ref)
+            d2 = squared_distances(x[:3], ref.centers)
             out["node_d2"] = tuple(jnp.minimum(a, b) for a, b in zip(carry["node_d2"], d2))
             out["node_violation"] = carry["node_violation"] + sum(
-                jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
+                penetration(g, jnp) for g in sphere_gaps(d2, ref.radii, jnp)
             )
             if C:
-                g = _gaps(x[:3], ref)
+                g = cylinder_gaps(x[:3], ref.cylinders, jnp)
                 out["node_gap"] = tuple(jnp.minimum(a, b) for a, b in zip(carry["node_gap"], g))
-                out["node_violation"] += sum(jnp.maximum(0.0, -gj) for gj in g)
+                out["node_violation"] += sum(penetration(gj, jnp) for gj in g)
         if with_ratio:
             r = _ratio(q_inv, c, eta)
             worse = r > carry["ratio_max"]
@@ -494,19 +489,10 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
         else:
             us, ue, sat = _ramp(plant, policy, pol_in, ua_nom, ub_nom, eta)
         out["saturated"] = carry["saturated"] | sat
-        # ||us + s du||^2 = a + s (2 b + s c) along the ramp, du = ue - us
         du = tuple(ue[i] - us[i] for i in range(3))
-        qa = us[0] ** 2 + us[1] ** 2 + us[2] ** 2
-        qb = us[0] * du[0] + us[1] * du[1] + us[2] * du[2]
-        qc = du[0] ** 2 + du[1] ** 2 + du[2] ** 2
-        norm_start = jnp.sqrt(qa)
-        norm_end = jnp.sqrt(jnp.maximum(qa + 2.0 * qb + qc, 0.0))
-        gl = sum(
-            float(wg) * jnp.sqrt(jnp.maximum(qa + float(sg) * (2.0 * qb + float(sg) * qc), 0.0))
-            for sg, wg in zip(GL_NODES, GL_WEIGHTS)
-        )
+        norm_start, norm_end, mean_norm = ramp_norms(us, ue, jnp)
         out["fuel"] = carry["fuel"] + norm_start
-        out["fuel_integral"] = carry["fuel_integral"] + plant.dt * gl
+        out["fuel_integral"] = carry["fuel_integral"] + plant.dt * mean_norm
         out["max_thrust"] = jnp.maximum(carry["max_thrust"], jnp.maximum(norm_start, norm_end))
         if refine:  # |u / m + g| along the ramp is largest at an end
             accel = [_accel_norm(plant, u) for u in (us, ue)]
@@ -521,10 +507,11 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
 
         p = [closed_form(co["p"], i) for i in range(3)]
         if J and not C:
-            mins = _min_over_substeps(tuple(_dist2(p, ref)))
+            mins = _min_over_substeps(tuple(squared_distances(p, ref.centers)))
             out["path_d2"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_d2"], mins))
         elif C:
-            mins = _min_over_substeps((*_dist2(p, ref), *_gaps(p, ref)))
+            gaps = cylinder_gaps(p, ref.cylinders, jnp)
+            mins = _min_over_substeps((*squared_distances(p, ref.centers), *gaps))
             out["path_d2"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_d2"], mins))
             out["path_gap"] = tuple(jnp.minimum(a, m) for a, m in zip(carry["path_gap"], mins[J:]))
         v_end = [closed_form(co["v_end"], i)[0] for i in range(3)]
@@ -554,7 +541,7 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
             v = [closed_form(co["v"], i) for i in range(3)]
             ys = (jnp.stack(p + v, axis=-1), jnp.stack(us), jnp.stack(ue))
         elif refine:
-            clear = [jnp.sqrt(m) - r for m, r in zip(mins, ref.radii)]
+            clear = sphere_gaps(mins, ref.radii, jnp)
             ys = (tuple(x), functools.reduce(jnp.minimum, clear), (us, ue) if stepped else ())
         else:
             ys = None
@@ -576,21 +563,21 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
     if refine:  # the node metrics from the interval starts and the end
         nodes, node_clear_sampled, ramps = ys
         positions = tuple(jnp.concatenate([nodes[i], x[i][None]]) for i in range(3))
-        d2_nodes = _dist2(positions, ref)
+        d2_nodes = squared_distances(positions, ref.centers)
         node_d2 = [jnp.min(a) for a in d2_nodes]
         node_violation = sum(
-            jnp.sum(jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2_nodes[j]))) for j in range(J)
+            jnp.sum(penetration(g, jnp)) for g in sphere_gaps(d2_nodes, ref.radii, jnp)
         )
     else:
-        d2 = _dist2(x[:3], ref)
+        d2 = squared_distances(x[:3], ref.centers)
         node_d2 = [jnp.minimum(a, b) for a, b in zip(carry["node_d2"], d2)]
         node_violation = carry["node_violation"] + sum(
-            jnp.maximum(0.0, ref.radii[j] - jnp.sqrt(d2[j])) for j in range(J)
+            penetration(g, jnp) for g in sphere_gaps(d2, ref.radii, jnp)
         )
         if C:
-            g = _gaps(x[:3], ref)
+            g = cylinder_gaps(x[:3], ref.cylinders, jnp)
             node_gap = [jnp.minimum(a, b) for a, b in zip(carry["node_gap"], g)]
-            node_violation = node_violation + sum(jnp.maximum(0.0, -gj) for gj in g)
+            node_violation = node_violation + sum(penetration(gj, jnp) for gj in g)
     ratio_max, peak, later = carry["ratio_max"], carry["ratio_peak_node"], carry["ratio_later"]
     if with_ratio:
         r = _ratio(ref.q_inv[N], ref.c[N], tuple(x[i] - ref.x_nom[N, i] for i in range(6)))
@@ -608,9 +595,7 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
             us, ue, _ = _ramp(plant, policy, pol_in, ref.u_nom[k], ref.u_nom[k + 1], eta)
             return us, ue
 
-        node_clear = jnp.min(
-            jnp.stack([jnp.sqrt(node_d2[j]) - ref.radii[j] for j in range(J)]), axis=0
-        )
+        node_clear = jnp.min(jnp.stack(sphere_gaps(node_d2, ref.radii, jnp)), axis=0)
         path_clear, lower = exact_clearance.refine_flight(
             plant,
             ref,
@@ -627,12 +612,12 @@ def _flight(plant, ref, policy, wind, eta0, with_ratio, record, mode):
         cylinder_node = node_gap if C else []
         cylinder_path = list(carry["path_gap"]) if C else []
         node_clear = jnp.min(
-            jnp.stack([jnp.sqrt(node_d2[j]) - ref.radii[j] for j in range(J)] + cylinder_node),
+            jnp.stack(sphere_gaps(node_d2, ref.radii, jnp) + cylinder_node),
             axis=0,
         )
         path_d2 = carry["path_d2"]
         path_clear = jnp.min(
-            jnp.stack([jnp.sqrt(path_d2[j]) - ref.radii[j] for j in range(J)] + cylinder_path),
+            jnp.stack(sphere_gaps(path_d2, ref.radii, jnp) + cylinder_path),
             axis=0,
         )
         path_clear = jnp.minimum(path_clear, node_clear)
