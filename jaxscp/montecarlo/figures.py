@@ -4,7 +4,7 @@ The section records what its figures draw while it evaluates (`Recorded`, writte
 `flights.npz` beside summary.csv); `draw` reads that file alone and writes into `figures/`:
 flights_<strategy>.png (the first `figure_samples` flights through the study's first wind class,
 red where collided, with the adversarial worst), min_clearance.png (per wind class, every
-strategy's histogram of the per-sample min path clearance) and, with a funnel,
+strategy's distribution of the per-sample min path clearance) and, with a funnel,
 containment_ratio.png (c_k eta_k^T Q_k^-1 eta_k along flights that start on the boundary of
 E_0, with the adversarial worst). `draw(folder)` redraws them from a study's result folder.
 """
@@ -157,20 +157,30 @@ def _flights_figure(plotting, scenario, recorded, name, flights, folder) -> Path
 
 
 def _min_clearance_figure(plt, recorded, folder) -> Path:
-    """min_clearance.png: per wind class, each strategy's histogram (density)."""
+    """min_clearance.png: per wind class, each strategy's empirical distribution of the min
+    path clearance, the share of samples at or below each clearance (from the recorded
+    histograms: exact at the bin edges). At 0 it reads the collision rate; a strategy whose
+    samples agree (WARC in constant wind) is a step, not a spike that hides the others."""
     classes = list(recorded.histograms)
     cols = min(4, len(classes))
     rows = -(-len(classes) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
-    for ax in axes.flat[len(classes) :]:
-        ax.set_visible(False)
+    spare = list(axes.flat[len(classes) :])
+    for ax in spare:
+        ax.axis("off")
     for ax, wc in zip(axes.flat, classes):
         for name, (counts, edges) in recorded.histograms[wc].items():
-            ax.hist(edges[:-1], edges, weights=counts, histtype="step", label=name, density=True)
+            share = np.concatenate([[0.0], np.cumsum(counts) / max(int(np.sum(counts)), 1)])
+            ax.plot(edges, share, lw=1.0, label=name)
         ax.axvline(0.0, color="k", lw=0.8)
+        ax.set_ylim(0.0, 1.02)
         ax.set_title(wc, fontsize=9)
         ax.set_xlabel("min path clearance [m]")
-    axes[0][0].legend(fontsize=7)
+        ax.set_ylabel("share of samples <= clearance", fontsize=8)
+    if spare:  # the legend in the first empty panel, clear of the curves
+        spare[0].legend(*axes[0][0].get_legend_handles_labels(), loc="center", fontsize=8)
+    else:
+        axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     path = folder / "min_clearance.png"
     fig.savefig(path, dpi=120)
