@@ -251,6 +251,8 @@ def test_batched_receding_agrees_with_cvxpy(small, variant):
     check(agreement(small, variant, wind), len(wind))
 
 
+@pytest.mark.slow  # the default run holds the pillars' stage rows equal to the lowered ones
+# (test_stage_obstacle_rows_are_the_lowered_ones) and the spheres' flights equal to cvxpy's
 def test_batched_receding_agrees_with_cvxpy_around_pillars(paper):
     """The plain variant around the pillars (cylinders through the plane): a flight in each of
     two wind classes agrees."""
