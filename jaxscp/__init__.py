@@ -31,6 +31,8 @@ _EXPORTS = {
     "Affine": "jaxscp.control",
     "evaluate": "jaxscp.evaluation",
     "Evaluation": "jaxscp.evaluation",
+    "Receding": "jaxscp.evaluation",
+    "HalfSpace": "jaxscp.scp",
     "fly": "jaxscp.evaluation",
     "RecordedFlight": "jaxscp.evaluation",
     "load_funnel": "jaxscp.montecarlo.rollout",
@@ -49,6 +51,7 @@ if TYPE_CHECKING:
     from jaxscp.control import Affine as Affine
     from jaxscp.control import Controller as Controller
     from jaxscp.evaluation import Evaluation as Evaluation
+    from jaxscp.evaluation import Receding as Receding
     from jaxscp.evaluation import RecordedFlight as RecordedFlight
     from jaxscp.evaluation import evaluate as evaluate
     from jaxscp.evaluation import fly as fly
@@ -57,6 +60,7 @@ if TYPE_CHECKING:
     from jaxscp.obstacles import Cylinder as Cylinder
     from jaxscp.obstacles import Sphere as Sphere
     from jaxscp.planning import plan as plan
+    from jaxscp.scp import HalfSpace as HalfSpace
     from jaxscp.scp import ScpEngine as ScpEngine
     from jaxscp.scp import ScpError as ScpError
     from jaxscp.scp import ScpResult as ScpResult

@@ -3,21 +3,47 @@ per-sample results and summary statistics."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from jaxscp.config import ConfigError, Scenario, WindAxes, WindConfig
+from jaxscp.config import ConfigError, Scenario, ScpConfig, WindAxes, WindConfig
 from jaxscp.control import Affine, Controller
 
 if TYPE_CHECKING:
     import pandas as pd
 
     from jaxscp.executor import Executor
+    from jaxscp.scp import HalfSpace
     from jaxscp.trajectory import Trajectory
     from jaxscp.wind import WindSpec
+
+
+RECEDING_BACKENDS = ("batched", "cvxpy")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Receding:
+    """Receding-horizon SCP as a controller of `evaluate` (thesis 6.4-6.5): at every node the
+    SCP re-solved over the remaining horizon from the observed state, warm-started from the
+    previous plan, with soft `walls` or WARC's drift correction. Flown by the batched JAX
+    solver (`backend="batched"`, `jaxscp.batched.receding`) or by the cvxpy engine one flight
+    at a time on the evaluation's executor ("cvxpy", the reference). Its rows add the solver
+    columns: samples with a node not converged, and such nodes in all."""
+
+    scp: ScpConfig = dataclasses.field(default_factory=ScpConfig)
+    walls: tuple[HalfSpace, ...] = ()  # soft walls normal . p <= offset + eps (thesis 6.5.1)
+    warc: bool = False  # WARC: the observed drift added to every re-solve (thesis 6.5.2)
+    backend: str = "batched"
+
+    def __post_init__(self) -> None:
+        if self.backend not in RECEDING_BACKENDS:
+            raise ConfigError(
+                f"backend: must be one of {', '.join(RECEDING_BACKENDS)}, got {self.backend!r}"
+            )
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -33,14 +59,22 @@ class Evaluation:
     def summary(self) -> pd.DataFrame:
         """One row per controller and wind class: collisions with Clopper-Pearson intervals,
         fuel, terminal error and clearance statistics (the Monte Carlo summary's columns)."""
-        from jaxscp.montecarlo.stats import summary_row, summary_table
+        import pandas as pd
 
-        rows = [
-            summary_row(name, wind_class, self.channel, self.w_max, m, name in self.funnels)
+        from jaxscp.montecarlo.stats import summary_row, summary_table
+        from jaxscp.montecarlo.tracking import FLAG_COLUMNS, flag_columns
+
+        per_row = [
+            (summary_row(name, wind_class, self.channel, self.w_max, m, name in self.funnels), m)
             for wind_class, per_controller in self.samples.items()
             for name, m in per_controller.items()
         ]
-        return summary_table(rows)
+        table = summary_table([row for row, _ in per_row])
+        if any("solver_flagged" in m for _, m in per_row):  # a receding controller's columns
+            flags = [flag_columns(m) for _, m in per_row]
+            for c in FLAG_COLUMNS:
+                table[c] = pd.array([f[c] for f in flags], dtype="Int64")
+        return table
 
     def comparisons(self, pairs: Sequence[tuple[str, str]] | None = None) -> pd.DataFrame:
         """Paired comparisons per wind class (every pair, or `pairs`): the exact McNemar test on
@@ -313,6 +347,44 @@ def _is_funnel(controller: Any) -> bool:
     return all(hasattr(controller, a) for a in ("x_nom", "u_nom", "Q", "c", "gains"))
 
 
+def _check_receding(name: str, controller: Receding, scenario: Scenario) -> None:
+    """ConfigError naming the controller where its solver cannot fly the scenario."""
+    import jax
+
+    if not jax.config.read("jax_enable_x64"):
+        raise ConfigError(f"controllers[{name!r}]: receding SCP needs jax_enable_x64 (float64)")
+    if controller.backend == "batched":
+        from jaxscp.batched.receding import check_supported
+
+        try:
+            check_supported(scenario, controller.scp)
+        except ConfigError as err:
+            raise ConfigError(f"controllers[{name!r}]: {err}") from None
+
+
+def _fly_receding(
+    controller: Receding,
+    setup: _Setup,
+    nominal: Trajectory,
+    wind_class: str,
+    n: int,
+    executor: Executor | None,
+) -> dict[str, np.ndarray]:
+    """The per-sample metrics (and solver columns) of a `Receding` controller through samples
+    0..n-1 of the class: the winds every other controller meets."""
+    from jaxscp.executor import LocalExecutor
+    from jaxscp.montecarlo import receding
+
+    wind, _ = setup.batch(wind_class)(np.arange(n))
+    winds = {wind_class: np.asarray(wind, dtype=np.float64)}
+    options = dict(walls=tuple(controller.walls), warc=controller.warc)
+    S, scenario, scp = setup.spec.n_substeps, setup.scenario, controller.scp
+    if controller.backend == "batched":
+        return receding.evaluate_batched(scenario, scp, nominal, winds, S, **options)[0][wind_class]
+    with LocalExecutor(1) if executor is None else contextlib.nullcontext(executor) as ex:
+        return receding.evaluate(ex, scenario, scp, nominal, winds, S, **options)[0][wind_class]
+
+
 def evaluate(
     controllers: Mapping[str, Any],
     scenario: Scenario,
@@ -328,9 +400,10 @@ def evaluate(
     exactness: str = "verdicts",
     executor: Executor | None = None,
 ) -> Evaluation:
-    """Fly every controller (name -> `Controller`, or a funnel: its feedback about its own
-    nominal, with containment ratios and escapes) about `nominal` through n winds of each
-    class, ||w(t)|| <= wind.w_max along wind.axes, sample i of a class drawn from a key folded
+    """Fly every controller (name -> `Controller`; a funnel: its feedback about its own
+    nominal, with containment ratios and escapes; or `Receding`, re-solving the SCP at every
+    node) about `nominal` through n winds of each class, ||w(t)|| <= wind.w_max along
+    wind.axes, sample i of a class drawn from a key folded
     from (seed, the class's name, i): the same winds for every controller, and those of a
     Monte Carlo study with the same seed. Collision verdicts are exact in continuous time
     (`exactness`: see `rollout.evaluate`). Arrays are float64 when JAX's x64 mode is on,
@@ -350,11 +423,13 @@ def evaluate(
     if not controllers:
         raise ConfigError("controllers: give at least one (name -> Controller)")
     for name, controller in controllers.items():
-        if not (isinstance(controller, Controller) or _is_funnel(controller)):
+        if not isinstance(controller, Controller | Receding) and not _is_funnel(controller):
             raise ConfigError(
-                f"controllers[{name!r}]: must be a jaxscp.Controller or a funnel, "
-                f"got {type(controller)}"
+                f"controllers[{name!r}]: must be a jaxscp.Controller, a funnel or a "
+                f"jaxscp.Receding, got {type(controller)}"
             )
+        if isinstance(controller, Receding):
+            _check_receding(name, controller, scenario)
     unknown = [c for c in classes if c not in WIND_CLASSES]
     if unknown or not classes:
         raise ConfigError(
@@ -371,7 +446,7 @@ def evaluate(
         scenario=scenario,
         x_nom=np.asarray(nominal.x, dtype=float),
         u_nom=np.asarray(nominal.u, dtype=float),
-        controllers=dict(controllers),
+        controllers={k: c for k, c in controllers.items() if not isinstance(c, Receding)},
         spec=WindSpec.along(
             wind.directions,
             scenario,
@@ -383,12 +458,19 @@ def evaluate(
         x64=bool(jax.config.read("jax_enable_x64")),
     )
     plant, flights = setup.flights()
-    for name, c in controllers.items():
+    for name, c in setup.controllers.items():
         if not _is_funnel(c):
             _check_controller(name, c, flights[name][0])
     samples: dict[str, Any] = {}
     for wind_class in classes:
-        if executor is None:
+        receding = {
+            name: _fly_receding(c, setup, nominal, wind_class, n, executor)
+            for name, c in controllers.items()
+            if isinstance(c, Receding)
+        }
+        if not flights:
+            samples[wind_class] = receding
+        elif executor is None:
             samples[wind_class] = rollout.evaluate(
                 plant,
                 flights,
@@ -398,10 +480,14 @@ def evaluate(
                 label=wind_class,
                 exactness=exactness,
             )
-            continue
-        samples[wind_class] = fly_pieces(
-            executor, setup, plant, flights, wind_class, n, chunk_size, exactness
-        )
+        else:
+            samples[wind_class] = fly_pieces(
+                executor, setup, plant, flights, wind_class, n, chunk_size, exactness
+            )
+        samples[wind_class] = {  # in the order the controllers were given
+            name: receding[name] if name in receding else samples[wind_class][name]
+            for name in controllers
+        }
     funnels = tuple(name for name, c in controllers.items() if _is_funnel(c))
     return Evaluation(
         samples=samples, channel=scenario.wind_channel, w_max=wind.w_max, funnels=funnels

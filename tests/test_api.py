@@ -320,3 +320,93 @@ def test_comparisons_pair_the_same_winds(example):
     discordant = int(row["a_only"] + row["b_only"])
     p = scipy.stats.binomtest(int(row["a_only"]), discordant, 0.5).pvalue
     assert row["mcnemar_exact_p"] == pytest.approx(p, rel=1e-9)
+
+
+@pytest.fixture(scope="module")
+def small_paper(paper):
+    """The paper scenario on 6 intervals of 4/3 s (the same 8 s flight), and its nominal."""
+    scenario = dataclasses.replace(paper.scenario, n_intervals=6, dt=8.0 / 6)
+    nominal = js.plan(scenario, paper.scp).raise_for_status().trajectory
+    return scenario, paper.scp, nominal
+
+
+def _receding_evaluation(small_paper, backend):
+    scenario, scp, nominal = small_paper
+    return js.evaluate(
+        {
+            "open_loop": js.Affine.open_loop(scenario),
+            "warc": js.Receding(scp=scp, warc=True, backend=backend),
+        },
+        scenario,
+        nominal,
+        wind=js.WindConfig(w_max=1.0, axes="y"),
+        wind_classes="piecewise_interval",
+        n=3,
+        n_substeps=5,
+        exactness="sampled",
+    )
+
+
+def _host_flights(small_paper, strategy_of):
+    """Metrics of closed_loop.fly(strategy) through samples 0..2 of the class, here."""
+    scenario, scp, nominal = small_paper
+    S, cls = 5, "piecewise_interval"
+    spec = WindSpec(w_max=1.0, axes=(1,), n_intervals=6, n_substeps=S, dt=scenario.dt)
+    winds = sample_wind(named_key(0, "wind", cls), jnp.arange(3), cls, spec)
+    maps = substep_maps(scenario, S)
+    return [
+        fly(strategy_of(), scenario, np.repeat(np.asarray(w), S, axis=1), maps).metrics(scenario)
+        for w in winds
+    ]
+
+
+def test_receding_scp_flies_the_winds_every_controller_meets(small_paper):
+    """`js.Receding` (WARC through cvxpy) in `js.evaluate`: its rows are `RecedingScp` flown by
+    the host closed loop through the very winds the open loop meets on the fast path (whose
+    rows are that closed loop's too); the summary gains the solver columns, empty for the
+    open loop."""
+    from jaxscp.scp import ScpEngine
+    from jaxscp.strategies.feedback import OpenLoop
+    from jaxscp.strategies.replanning import RecedingScp
+
+    scenario, scp, nominal = small_paper
+    out = _receding_evaluation(small_paper, "cvxpy")
+    open_loop = _host_flights(small_paper, lambda: OpenLoop(nominal=nominal))
+    warc = _host_flights(
+        small_paper,
+        lambda: RecedingScp(engine=ScpEngine(scenario, scp), nominal=nominal, warc=True),
+    )
+    for name, host in (("open_loop", open_loop), ("warc", warc)):
+        frame = out.frame(name, "piecewise_interval")
+        for i, ref in enumerate(host):
+            for k in ("fuel", "fuel_integral", "min_clearance_path", "terminal_error"):
+                assert frame[k][i] == pytest.approx(float(getattr(ref, k)), abs=1e-9), (name, k)
+    summary = out.summary()
+    assert list(summary["strategy"]) == ["open_loop", "warc"]
+    assert summary["solver_flagged"].isna().tolist() == [True, False]
+    assert summary["solver_flagged"][1] == 0  # every re-solve converged
+
+
+@pytest.mark.slow  # the batched solver agrees with cvxpy node by node in
+# test_batched_receding.py; this is the same route through js.evaluate
+def test_receding_scp_batched_equals_cvxpy_through_evaluate(small_paper):
+    cvxpy = _receding_evaluation(small_paper, "cvxpy").frame("warc", "piecewise_interval")
+    batched = _receding_evaluation(small_paper, "batched").frame("warc", "piecewise_interval")
+    clearance = batched["min_clearance_path"], cvxpy["min_clearance_path"]
+    np.testing.assert_allclose(*clearance, atol=1e-4)
+    np.testing.assert_array_equal(batched["collided"], cvxpy["collided"])
+
+
+def test_receding_scp_it_cannot_fly_is_named(small_paper):
+    scenario, scp, nominal = small_paper
+    with pytest.raises(js.ConfigError, match="backend: must be one of batched, cvxpy"):
+        js.Receding(backend="gpu")
+    barrier = dataclasses.replace(scp, obstacle_linearization="barrier")
+    with pytest.raises(js.ConfigError, match=r"controllers\['w'\]: scp.obstacle_linearization"):
+        js.evaluate(
+            {"w": js.Receding(scp=barrier)},
+            scenario,
+            nominal,
+            wind=js.WindConfig(w_max=1.0, axes="y"),
+            n=2,
+        )
