@@ -379,8 +379,24 @@ def _fly_receding(
     winds = {wind_class: np.asarray(wind, dtype=np.float64)}
     options = dict(walls=tuple(controller.walls), warc=controller.warc)
     S, scenario, scp = setup.spec.n_substeps, setup.scenario, controller.scp
-    if controller.backend == "batched":
+    if controller.backend == "batched" and executor is None:
         return receding.evaluate_batched(scenario, scp, nominal, winds, S, **options)[0][wind_class]
+    if controller.backend == "batched":  # the batch whole, as the Monte Carlo section sends it
+        import jax
+
+        from jaxscp.trajectory import Trajectory
+
+        task = receding.BatchedTask(
+            scenario=scenario,
+            scp=scp,
+            nominal=Trajectory(x=setup.x_nom, u=setup.u_nom, t=np.asarray(nominal.t)),
+            winds=winds,
+            n_substeps=S,
+            keep_paths=0,
+            devices=len(jax.devices()),
+            **options,
+        )
+        return executor.map(receding.fly_batched_task, [task])[0][0][wind_class]
     with LocalExecutor(1) if executor is None else contextlib.nullcontext(executor) as ex:
         return receding.evaluate(ex, scenario, scp, nominal, winds, S, **options)[0][wind_class]
 

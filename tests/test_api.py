@@ -330,7 +330,7 @@ def small_paper(paper):
     return scenario, paper.scp, nominal
 
 
-def _receding_evaluation(small_paper, backend):
+def _receding_evaluation(small_paper, backend, executor=None):
     scenario, scp, nominal = small_paper
     return js.evaluate(
         {
@@ -344,6 +344,7 @@ def _receding_evaluation(small_paper, backend):
         n=3,
         n_substeps=5,
         exactness="sampled",
+        executor=executor,
     )
 
 
@@ -390,11 +391,19 @@ def test_receding_scp_flies_the_winds_every_controller_meets(small_paper):
 @pytest.mark.slow  # the batched solver agrees with cvxpy node by node in
 # test_batched_receding.py; this is the same route through js.evaluate
 def test_receding_scp_batched_equals_cvxpy_through_evaluate(small_paper):
+    """The batched rows against the cvxpy ones, and the same batch flown on a 2-process pool
+    equal to the in-process one bit for bit."""
+    from jaxscp.executor import LocalExecutor
+
     cvxpy = _receding_evaluation(small_paper, "cvxpy").frame("warc", "piecewise_interval")
     batched = _receding_evaluation(small_paper, "batched").frame("warc", "piecewise_interval")
     clearance = batched["min_clearance_path"], cvxpy["min_clearance_path"]
     np.testing.assert_allclose(*clearance, atol=1e-4)
     np.testing.assert_array_equal(batched["collided"], cvxpy["collided"])
+    with LocalExecutor(2) as pool:
+        pooled = _receding_evaluation(small_paper, "batched", pool)
+    pd_testing = pytest.importorskip("pandas.testing")
+    pd_testing.assert_frame_equal(pooled.frame("warc", "piecewise_interval"), batched)
 
 
 def test_receding_scp_it_cannot_fly_is_named(small_paper):
