@@ -335,6 +335,7 @@ TABLES: dict[str, tuple[str, Callable[[pd.DataFrame], str]]] = {
     "FORCE_TABLE": ("paper_force/strategies.csv", strategies_table),
     "DRAG_TABLE": ("paper_drag/strategies.csv", strategies_table),
     "MC_TABLE": ("montecarlo/summary.csv", montecarlo_table),
+    "RECEDING_TABLE": ("receding/summary.csv", montecarlo_table),
     "BENCH_TABLE": ("bench/bench.csv", bench_table),
     "LATENCY_TABLE": ("bench/latency.csv", bench_table),
     "COMPARISONS": ("montecarlo/comparisons.csv", comparisons_paragraph),
