@@ -52,7 +52,7 @@ def ramp_norms(us: Sequence[Any], ue: Sequence[Any], xp: ModuleType = np) -> tup
     du = [ue[i] - us[i] for i in range(3)]
     qa = squared_norm(us)
     qb = us[0] * du[0] + us[1] * du[1] + us[2] * du[2]
-    qc = du[0] ** 2 + du[1] ** 2 + du[2] ** 2
+    qc = squared_norm(du)
     norm_start = xp.sqrt(qa)
     norm_end = xp.sqrt(xp.maximum(qa + 2.0 * qb + qc, 0.0))
     mean = sum(
@@ -198,6 +198,40 @@ def flight_metrics(
     program per shape (vmapped inside the batch evaluators)."""
     return _jitted_metrics()(
         x, u_start, u_end, path, centers, radii, x_final, dt=dt, cylinders=tuple(cylinders)
+    )
+
+
+@functools.cache
+def _jitted_batch_metrics():
+    import jax
+
+    def batch(x, u_start, u_end, path, centers, radii, x_final, dt, cylinders):
+        one = functools.partial(flight_metrics, cylinders=cylinders)
+        return jax.vmap(one, in_axes=(0, 0, 0, 0, None, None, None, None))(
+            x, u_start, u_end, path, centers, radii, x_final, dt
+        )
+
+    return jax.jit(batch, static_argnames=("dt", "cylinders"))
+
+
+def batch_flight_metrics(scenario, x: Any, u_start: Any, u_end: Any, path: Any) -> FlightMetrics:
+    """`flight_metrics` of flights with a leading sample axis (x (n, K, 6), u_start/u_end
+    (n, N, 3), path (n, M, 3)) against every obstacle of the scenario, in float64; one compiled
+    program per shape (the batched solvers' per-sample metrics)."""
+    import jax.numpy as jnp
+
+    centers, radii = sphere_arrays(scenario)
+    f64 = functools.partial(jnp.asarray, dtype=jnp.float64)
+    return _jitted_batch_metrics()(
+        f64(x),
+        f64(u_start),
+        f64(u_end),
+        f64(path),
+        f64(centers),
+        f64(radii),
+        f64(scenario.x_final),
+        dt=float(scenario.dt),
+        cylinders=scenario.cylinders,
     )
 
 

@@ -36,7 +36,6 @@ import dataclasses
 import threading
 import warnings
 from collections.abc import Callable, Mapping
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -46,7 +45,7 @@ from jaxscp.batched.receding import OK, STATUSES, RecedingSettings, batched_rece
 from jaxscp.closed_loop import Flight, fly
 from jaxscp.config import Scenario, ScpConfig
 from jaxscp.executor import Executor
-from jaxscp.metrics import flight_metrics, sphere_arrays
+from jaxscp.metrics import batch_flight_metrics
 from jaxscp.montecarlo.tracking import expand_wind
 from jaxscp.scp import HalfSpace, ScpEngine
 from jaxscp.simulate import SubstepMaps, substep_maps
@@ -124,23 +123,6 @@ def fly_receding(
     return fly(strategy, engine.scenario, wind, maps)
 
 
-@partial(jax.jit, static_argnames=("dt", "cylinders"))
-def _metrics(x, u_start, u_end, path, centers, radii, x_final, dt: float, cylinders=()):
-    return jax.vmap(
-        partial(flight_metrics, cylinders=cylinders), in_axes=(0, 0, 0, 0, None, None, None, None)
-    )(x, u_start, u_end, path, centers, radii, x_final, dt)
-
-
-def _obstacles(scenario: Scenario) -> dict:
-    """The scenario's obstacles as `_metrics` reads them: sphere arrays, the cylinders."""
-    centers, radii = sphere_arrays(scenario)
-    return dict(
-        centers=jnp.asarray(centers, dtype=jnp.float64),
-        radii=jnp.asarray(radii, dtype=jnp.float64),
-        cylinders=scenario.cylinders,
-    )
-
-
 def sample_metrics(
     scenario: Scenario, flights: list[Flight]
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -150,15 +132,7 @@ def sample_metrics(
     u_start = np.stack([f.u_start for f in flights])
     u_end = np.stack([f.u_end for f in flights])
     path = np.stack([f.path[:, :3] for f in flights])
-    m = _metrics(
-        jnp.asarray(x, dtype=jnp.float64),
-        jnp.asarray(u_start, dtype=jnp.float64),
-        jnp.asarray(u_end, dtype=jnp.float64),
-        jnp.asarray(path, dtype=jnp.float64),
-        x_final=jnp.asarray(scenario.x_final, dtype=jnp.float64),
-        dt=float(scenario.dt),
-        **_obstacles(scenario),
-    )
+    m = batch_flight_metrics(scenario, x, u_start, u_end, path)
     out = {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
     n = len(flights)
     statuses = np.array([f.statuses for f in flights], dtype=str).reshape(n, -1)
@@ -347,14 +321,8 @@ def fly_batched_task(
 
 def _flight_metrics(scenario: Scenario, flights):
     """The per-sample metrics of batched receding flights."""
-    return _metrics(
-        flights.x,
-        flights.u_start,
-        flights.u_end,
-        flights.path[..., :3],
-        x_final=jnp.asarray(scenario.x_final, dtype=jnp.float64),
-        dt=float(scenario.dt),
-        **_obstacles(scenario),
+    return batch_flight_metrics(
+        scenario, flights.x, flights.u_start, flights.u_end, flights.path[..., :3]
     )
 
 

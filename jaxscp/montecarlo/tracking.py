@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Mapping
-from functools import partial
 from typing import TYPE_CHECKING
 
 import jax
@@ -33,7 +32,7 @@ from jaxscp import registry
 from jaxscp.batched.qp import AdmmSettings, QpData
 from jaxscp.batched.tracking import TrackingFlights, fly_sharded, tracking_problems
 from jaxscp.config import Scenario, ScpConfig
-from jaxscp.metrics import flight_metrics, sphere_arrays
+from jaxscp.metrics import batch_flight_metrics
 from jaxscp.simulate import SubstepMaps, substep_maps
 from jaxscp.trajectory import Trajectory
 
@@ -55,36 +54,13 @@ def expand_wind(wind: jax.Array, n_substeps: int) -> jax.Array:
     return jnp.repeat(jnp.asarray(wind, dtype=jnp.float64), n_substeps // P, axis=2)
 
 
-@partial(jax.jit, static_argnames=("dt", "cylinders"))
-def _metrics(flights: TrackingFlights, centers, radii, x_final, dt: float, cylinders=()):
-    m = jax.vmap(
-        partial(flight_metrics, cylinders=cylinders), in_axes=(0, 0, 0, 0, None, None, None, None)
-    )(
-        flights.x,
-        flights.u_start,
-        flights.u_end,
-        flights.path[..., :3],
-        centers,
-        radii,
-        x_final,
-        dt,
-    )
-    flagged = ~(flights.converged & flights.feasible)  # (n, N)
-    return m, jnp.sum(flagged, axis=1)
-
-
 def sample_metrics(scenario: Scenario, flights: TrackingFlights) -> dict[str, np.ndarray]:
     """Per-sample metrics (n,) of batched tracking flights, with the keys of
     `rollout.SampleMetrics` (containment ratios 0: no funnel) plus the solver's flags."""
-    centers, radii = sphere_arrays(scenario)
-    m, flagged_nodes = _metrics(
-        flights,
-        jnp.asarray(centers, dtype=jnp.float64),
-        jnp.asarray(radii, dtype=jnp.float64),
-        jnp.asarray(scenario.x_final, dtype=jnp.float64),
-        float(scenario.dt),
-        cylinders=scenario.cylinders,
+    m = batch_flight_metrics(
+        scenario, flights.x, flights.u_start, flights.u_end, flights.path[..., :3]
     )
+    flagged = ~(np.asarray(flights.converged) & np.asarray(flights.feasible))  # (n, N)
     out = {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
     n = len(out["fuel"])
     out["saturated"] = np.asarray(flights.saturated)
@@ -93,7 +69,7 @@ def sample_metrics(scenario: Scenario, flights: TrackingFlights) -> dict[str, np
     out["ratio_max_after_start"] = np.zeros(n)
     failed = np.asarray(flights.failed_node)
     out["solver_flagged"] = failed >= 0
-    out["flagged_nodes"] = np.asarray(flagged_nodes)
+    out["flagged_nodes"] = np.sum(flagged, axis=1)
     out["failed_node"] = failed
     return out
 
