@@ -78,18 +78,21 @@ def _collect(results: Iterable[Any], on_result: Callable | None) -> list[Any]:
 
 
 @contextlib.contextmanager
-def _sigint_ignored():
-    """Ignore SIGINT while worker processes start (they inherit it), so a Ctrl-C sent to the
-    whole process group reaches only this process, which stops the workers; from the main
-    thread only."""
-    if threading.current_thread() is not threading.main_thread():
+def sigint_held_from_children():
+    """Block SIGINT in this thread while worker processes start: they inherit the blocked
+    signal, so a Ctrl-C sent to the whole process group reaches only this process, which
+    stops the workers. A SIGINT that arrives meanwhile is delivered when the block ends (an
+    ignored one would be lost). From the main thread only."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(
+        signal, "pthread_sigmask"
+    ):
         yield
         return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 class LocalExecutor:
@@ -115,7 +118,7 @@ class LocalExecutor:
             self._pool = ProcessPoolExecutor(
                 max_workers=self.n_workers, mp_context=multiprocessing.get_context("spawn")
             )
-        with _sigint_ignored():  # workers start on submit and inherit the ignored SIGINT
+        with sigint_held_from_children():  # workers start on submit
             futures = [self._pool.submit(fn, task) for task in tasks]
         try:
             return _collect((future.result() for future in futures), on_result)

@@ -536,12 +536,12 @@ class _Background:
     def __enter__(self) -> _Background:
         import jax
 
-        from jaxscp.executor import _sigint_ignored
+        from jaxscp.executor import sigint_held_from_children
 
         settings = {name: getattr(jax.config, name) for name in JAX_SETTINGS}
         level = logging.getLogger("jaxscp").getEffectiveLevel()
         self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-        with _sigint_ignored():  # Ctrl-C reaches this process, which stops the worker
+        with sigint_held_from_children():  # Ctrl-C reaches this process, which stops the worker
             self._future = self._pool.submit(
                 _precompute, self.key, self.study, self.cfg, settings, level
             )

@@ -486,7 +486,9 @@ def temporaries(results: Path) -> list[str]:
 )
 def test_an_interrupted_run_leaves_everything_as_it_was(tmp_path, signum, phase):
     """SIGINT / SIGTERM as soon as the temporary folder exists (the nominal solve in this
-    process), or while the local pool's workers fly receding-horizon samples."""
+    process), or while the local pool's workers fly receding-horizon samples (SIGINT then to
+    the process group, as Ctrl-C sends it). Under load the SIGINT case used to lose the
+    signal: it came while the workers started, when SIGINT was ignored rather than held."""
     psutil = pytest.importorskip("psutil")
     study = tmp_path / "paper.toml"
     study.write_text(foundation_toml() + POOL_TABLE)
@@ -503,7 +505,10 @@ def test_an_interrupted_run_leaves_everything_as_it_was(tmp_path, signum, phase)
                 return len(workers) == 2
 
             wait_until(pool_started, proc, "two pool workers")
-        proc.send_signal(signum)
+        if (signum, phase) == (signal.SIGINT, "workers"):
+            os.killpg(proc.pid, signum)  # Ctrl-C at a terminal: the whole process group
+        else:
+            proc.send_signal(signum)
         out, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
