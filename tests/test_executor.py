@@ -3,6 +3,7 @@
 import os
 import signal
 import socket
+import threading
 import time
 
 import pytest
@@ -15,6 +16,7 @@ from jaxscp.executor import (
     check_devices,
     cpu_count,
     open_executor,
+    sigint_held_from_children,
 )
 
 
@@ -30,20 +32,30 @@ def fail_on_two(t: int) -> int:
     return t
 
 
-def sigint_ignored(_: int) -> bool:
-    """Whether this worker ignores SIGINT."""
-    return signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+def sigint_held(_: int) -> bool:
+    """Whether this worker never receives SIGINT (blocked, as the parent held it when the
+    worker started)."""
+    return signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, set())
 
 
-def test_pool_workers_ignore_sigint_and_the_parent_keeps_its_handler():
+def test_pool_workers_never_see_sigint_and_the_parent_keeps_its_handler():
+    """Workers are started with SIGINT blocked; the parent's handler and mask are as before,
+    and a SIGINT that comes while the workers start is delivered to the parent after."""
+    caught = []
+
     def handler(signum, frame):
-        raise KeyboardInterrupt
+        caught.append(signum)
 
     previous = signal.signal(signal.SIGINT, handler)
     try:
         with LocalExecutor(2) as ex:
-            assert ex.map(sigint_ignored, [0, 1, 2, 3]) == [True] * 4
+            with sigint_held_from_children():
+                signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+                assert caught == []  # held
+            assert caught == [signal.SIGINT]  # delivered once the block ends
+            assert ex.map(sigint_held, [0, 1, 2, 3]) == [True] * 4
         assert signal.getsignal(signal.SIGINT) is handler
+        assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())
     finally:
         signal.signal(signal.SIGINT, previous)
 
