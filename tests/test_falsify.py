@@ -228,8 +228,8 @@ def test_tracking_plan_worst_wind(paper, nominal):
     first = seen[0][1]  # the random start: N(0, w_max^2) control points
     assert r.score <= np.min(first) and r.best[0] == np.min(first)
     assert r.score == min(float(np.min(s)) for _, s in seen)
-    alone = score(r.wind[None])
-    assert alone.shape == (1,) and alone[0] == pytest.approx(r.score, abs=1e-9, rel=0)
+    alone = score(np.broadcast_to(r.wind, (64, *r.wind.shape)))  # the search's batch shape
+    assert alone.shape == (64,) and alone[0] == pytest.approx(r.score, abs=1e-9, rel=0)
     assert np.all(np.linalg.norm(r.wind, axis=-1) <= 1.0 + 1e-12)
     assert np.all(r.wind[..., [0, 2]] == 0)
     calm = score(np.zeros((64, spec.n_intervals, 1, 3)))

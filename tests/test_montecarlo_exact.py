@@ -322,6 +322,7 @@ def test_collision_between_substep_ends_is_caught(setup, nominal):
         assert new["min_clearance_path"][0] == pytest.approx(dense[0], abs=1e-6)
 
 
+@pytest.mark.slow  # 16 s of its own kernels; the dense checks above hold the refinement
 def test_refinement_changes_nothing_far_from_obstacles(setup, nominal):
     """Spheres behind the start: every flight's nearest point is its start, which the sampled
     kernel already holds, so the continuous clearance equals the sampled one exactly and no
@@ -345,9 +346,11 @@ def test_refinement_changes_nothing_far_from_obstacles(setup, nominal):
     assert not sampled["collided"].any()
 
 
+@pytest.mark.slow  # 16 s of its own kernels; the adversarial search differentiates `fly`,
+# whose gradient test_montecarlo checks by default
 def test_exact_clearance_is_differentiable(setup):
     """jax.grad through fly_exact's clearance equals central differences of it (the minimum's
-    envelope derivative), as the adversarial search needs."""
+    envelope derivative)."""
     sc, plant, ref = setup["scenario"], setup["plant"], setup["ref"]
     policy = setup["policies"]["lqr"]
     wind = _winds(sc, "piecewise_substep", 1, 7)[0]
@@ -383,8 +386,9 @@ def test_unknown_exactness(setup):
 def test_progress_says_compiling_before_the_first_chunk(setup, capsys):
     """The bar reads "(compiling)" while the first chunk of a kernel not yet run compiles, and
     not when the same kernel runs again."""
-    sc, ref = setup["scenario"], setup["ref"]
-    plant = rollout.make_plant(sc, 4, (1,))  # a kernel no other test ran
+    sc = setup["scenario"]
+    ref = dataclasses.replace(setup["ref"], centers=(), radii=())  # no obstacles: quick to
+    plant = rollout.make_plant(sc, 4, (1,))  # compile, a kernel no other test ran
     spec = WindSpec(w_max=1.0, axes=(1,), n_intervals=sc.n_intervals, n_substeps=4, dt=sc.dt)
 
     def batch(idx):

@@ -59,7 +59,9 @@ def test_certificate_covers(paper, nominal, channel, certified, wind_class, w_ma
 
 def test_a_check_outside_the_certificate_is_marked_and_logged(paper, nominal, tmp_path, caplog):
     """A funnel certified for wind held over each interval, in the force channel, checked
-    under winds that vary inside an interval: the row says the certificate does not cover it."""
+    under winds that vary inside an interval: the row says the certificate does not cover it
+    (a class it covers, test_certificate_covers; one class: the force channel's kernels are
+    this test's own)."""
     force = dataclasses.replace(
         paper, scenario=dataclasses.replace(paper.scenario, wind_channel="force")
     )
@@ -69,7 +71,7 @@ def test_a_check_outside_the_certificate_is_marked_and_logged(paper, nominal, tm
     rollout.funnel_to_npz(funnel, path)
     cfg = mc_config(
         strategies=["funnel"],
-        wind_classes=["piecewise_interval", "telegraph"],
+        wind_classes=["telegraph"],
         w_max=0.5,
         samples=32,
         funnel_samples=32,
@@ -79,7 +81,6 @@ def test_a_check_outside_the_certificate_is_marked_and_logged(paper, nominal, tm
         section.run(section_context(force, nominal, tmp_path / "out"), cfg)
     frame = pd.read_csv(tmp_path / "out" / "summary.csv").set_index(["strategy", "wind_class"])
     covers = frame["certificate_covers"]
-    assert covers[("funnel_check", "piecewise_interval")] == True  # noqa: E712
     assert covers[("funnel_check", "telegraph")] == False  # noqa: E712
     assert covers[("funnel", "telegraph")] == False  # noqa: E712
     outside = [r.message for r in caplog.records if "outside the certificate" in r.message]

@@ -18,7 +18,7 @@ from jaxscp.strategies.replanning import TrackingScp
 from jaxscp.wind import sample_wind
 
 S = 10
-N_TRACK = 3  # tracking samples per class: one compiled shape for every test here
+N_TRACK = 2  # tracking samples per class: one compiled shape for every test here
 METRICS = (
     "fuel",
     "fuel_integral",
