@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -87,13 +88,13 @@ def _direction(key: jax.Array, spec: WindSpec, shape: tuple[int, ...] = ()) -> j
     )
 
 
-def _vector(key: jax.Array, spec: WindSpec, shape: tuple[int, ...] = ()) -> jax.Array:
+def _vector(key: jax.Array, spec: WindSpec, bound: Bound, shape: tuple[int, ...] = ()) -> jax.Array:
     """Vectors (*shape, 3) in the ball of radius w_max: on the bound with probability
     extreme_fraction, uniform in the ball otherwise."""
     kd, kr, ke = jax.random.split(key, 3)
     radius = jax.random.uniform(kr, shape) ** (1.0 / len(spec.axes))
-    radius = jnp.where(jax.random.uniform(ke, shape) < spec.extreme_fraction, 1.0, radius)
-    return spec.w_max * radius[..., None] * _direction(kd, spec, shape)
+    radius = jnp.where(jax.random.uniform(ke, shape) < bound.extreme_fraction, 1.0, radius)
+    return bound.w_max * radius[..., None] * _direction(kd, spec, shape)
 
 
 def _times(spec: WindSpec) -> jax.Array:
@@ -104,17 +105,17 @@ def _times(spec: WindSpec) -> jax.Array:
     return k * spec.dt + (j + 0.5) * h
 
 
-def _one(key: jax.Array, wind_class: str, spec: WindSpec) -> jax.Array:
+def _one(key: jax.Array, wind_class: str, spec: WindSpec, bound: Bound) -> jax.Array:
     N, S = spec.n_intervals, spec.n_substeps
     k1, k2, k3 = jax.random.split(key, 3)
     if wind_class == "constant":
-        w = jnp.broadcast_to(_vector(k1, spec), (N, 1, 3))
+        w = jnp.broadcast_to(_vector(k1, spec, bound), (N, 1, 3))
     elif wind_class == "piecewise_interval":
-        w = _vector(k1, spec, (N,))[:, None, :]
+        w = _vector(k1, spec, bound, (N,))[:, None, :]
     elif wind_class == "piecewise_substep":
-        w = _vector(k1, spec, (N, S))
+        w = _vector(k1, spec, bound, (N, S))
     elif wind_class == "bang_bang":
-        a = spec.w_max * _direction(k1, spec)
+        a = bound.w_max * _direction(k1, spec)
         sign = jnp.where(jax.random.bernoulli(k2, 0.5, (N,)), 1.0, -1.0)
         switch = jax.random.randint(k3, (N,), 1, max(S, 2))
         before = jnp.arange(S)[None, :] < switch[:, None]
@@ -122,28 +123,34 @@ def _one(key: jax.Array, wind_class: str, spec: WindSpec) -> jax.Array:
     elif wind_class == "sinusoid":
         f = jax.random.uniform(k2, minval=0.1, maxval=2.0)
         phase = jax.random.uniform(k3, maxval=2 * jnp.pi)
-        w = jnp.sin(2 * jnp.pi * f * _times(spec) + phase)[..., None] * _vector(k1, spec)
+        w = jnp.sin(2 * jnp.pi * f * _times(spec) + phase)[..., None] * _vector(k1, spec, bound)
     elif wind_class == "telegraph":
         h = spec.dt / S
         flips = jax.random.bernoulli(k2, 1.0 - jnp.exp(-1.0 * h), (N * S,))
         start = jax.random.bernoulli(k3, 0.5)
         parity = (jax.lax.associative_scan(jnp.add, flips.astype(jnp.int32)) + start) % 2
-        w = jnp.where(parity == 0, 1.0, -1.0).reshape(N, S)[..., None] * _vector(k1, spec)
+        w = jnp.where(parity == 0, 1.0, -1.0).reshape(N, S)[..., None] * _vector(k1, spec, bound)
     elif wind_class == "one_minus_cos":
         tf = N * spec.dt
         T = jax.random.uniform(k2, minval=min(0.5, tf), maxval=min(3.0, tf))
         t0 = jax.random.uniform(k3) * (tf - T)
         s = (_times(spec) - t0) / T
         shape = jnp.where((s >= 0) & (s <= 1), 0.5 * (1 - jnp.cos(2 * jnp.pi * s)), 0.0)
-        w = shape[..., None] * _vector(k1, spec)
+        w = shape[..., None] * _vector(k1, spec, bound)
     else:
         raise ValueError(f"unknown wind class {wind_class!r} (known: {', '.join(WIND_CLASSES)})")
     # Guard the bound against rounding: scale any vector above w_max back onto the sphere.
     norm = jnp.linalg.norm(w, axis=-1, keepdims=True)
-    return w * jnp.minimum(1.0, spec.w_max / jnp.maximum(norm, 1e-300))
+    return w * jnp.minimum(1.0, bound.w_max / jnp.maximum(norm, 1e-300))
 
 
-@partial(jax.jit, static_argnames=("wind_class", "spec", "dtype"))
+class Bound(NamedTuple):
+    """A spec's amplitude settings, traced inside the sampler."""
+
+    w_max: float | jax.Array  # m/s (drift) or m/s^2 (force)
+    extreme_fraction: float | jax.Array
+
+
 def sample_wind(
     key: jax.Array,
     indices: jax.Array,
@@ -151,9 +158,18 @@ def sample_wind(
     spec: WindSpec,
     dtype: jnp.dtype = jnp.float64,
 ) -> jax.Array:
-    """Profiles (n, N, P, 3) for sample numbers `indices` (n,), sample i from fold_in(key, i)."""
+    """Profiles (n, N, P, 3) for sample numbers `indices` (n,), sample i from fold_in(key, i);
+    compiled once per class, profile shape and batch size, whatever w_max and
+    extreme_fraction."""
+    bound = Bound(w_max=float(spec.w_max), extreme_fraction=float(spec.extreme_fraction))
+    shape_only = dataclasses.replace(spec, w_max=0.0, extreme_fraction=0.0)
+    return _sample_wind(key, indices, bound, wind_class, shape_only, dtype)
+
+
+@partial(jax.jit, static_argnames=("wind_class", "spec", "dtype"))
+def _sample_wind(key, indices, bound, wind_class, spec, dtype):
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(indices)
-    return jax.vmap(lambda k: _one(k, wind_class, spec))(keys).astype(dtype)
+    return jax.vmap(lambda k: _one(k, wind_class, spec, bound))(keys).astype(dtype)
 
 
 # ----------------------------------------------------------------------------- variates
