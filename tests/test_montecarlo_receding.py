@@ -236,20 +236,15 @@ def test_every_family_through_a_pickling_executor_gives_the_same_tables(
 ):
     """workers > 1: the linear strategy's chunks and the batched receding batch travel
     (pickled) through the executor, and the tables are byte-identical to the in-process run's
-    (with the tracking chunks and a second class too: -m slow, here and on a pool and a
-    cluster)."""
+    (with the tracking chunks too: -m slow, here and on a pool and a cluster)."""
     families = every_family().strategies if with_tracking else ["lqr", "receding_scp"]
-    classes = ["constant", "bang_bang"] if with_tracking else ["bang_bang"]
-    kw = dict(strategies=families, wind_classes=classes)
-    run_section(small, tmp_path / "in_process", every_family(**kw, workers=1))
+    run_section(small, tmp_path / "in_process", every_family(strategies=families, workers=1))
     executor = PicklingExecutor()
-    cfg = every_family(**kw, workers=2)
+    cfg = every_family(strategies=families, workers=2)
     entry, _, samples = run_section(small, tmp_path / "pickled", cfg, executor)
-    # per class: 2 linear chunks, (2 tracking chunks,) and one receding batch for all classes
-    n = len(classes)
-    calls = {"_fly_piece": 2 * n, "fly_batched_task": 1} | (
-        {"fly_task": 2 * n} if with_tracking else {}
-    )
+    # two classes: 2 linear chunks each, (2 tracking chunks each,) one receding batch (its
+    # 4 winds the shape test_replay's batched receding replay flies: one compiled solver)
+    calls = {"_fly_piece": 4, "fly_batched_task": 1} | ({"fly_task": 4} if with_tracking else {})
     assert executor.calls == calls
     assert entry["receding"]["receding_scp"]["executor"].endswith("in-process, pickled")
     assert tables(tmp_path / "pickled") == tables(tmp_path / "in_process")
