@@ -75,6 +75,13 @@ class WindSpec:
         )
 
 
+class Bound(NamedTuple):
+    """A spec's amplitude settings, traced inside the sampler."""
+
+    w_max: float | jax.Array  # m/s (drift) or m/s^2 (force)
+    extreme_fraction: float | jax.Array
+
+
 def _direction(key: jax.Array, spec: WindSpec, shape: tuple[int, ...] = ()) -> jax.Array:
     """Unit vectors (*shape, 3) uniform on the sphere of the wind axes."""
     if len(spec.axes) == 1:
@@ -142,13 +149,6 @@ def _one(key: jax.Array, wind_class: str, spec: WindSpec, bound: Bound) -> jax.A
     # Guard the bound against rounding: scale any vector above w_max back onto the sphere.
     norm = jnp.linalg.norm(w, axis=-1, keepdims=True)
     return w * jnp.minimum(1.0, bound.w_max / jnp.maximum(norm, 1e-300))
-
-
-class Bound(NamedTuple):
-    """A spec's amplitude settings, traced inside the sampler."""
-
-    w_max: float | jax.Array  # m/s (drift) or m/s^2 (force)
-    extreme_fraction: float | jax.Array
 
 
 def sample_wind(
