@@ -82,6 +82,15 @@ def test_the_adversarial_worst_replays_the_search(flown):
     )
 
 
+def test_a_check_inside_the_certificate_is_marked_covered(flown):
+    """The drift-channel funnel checked within its certified bound: every funnel row says the
+    certificate covers it (a class it does not cover: test_montecarlo_section)."""
+    ctx, _, _ = flown
+    summary = pd.read_csv(ctx.out_dir / "summary.csv")
+    rows = summary[summary["strategy"].isin(["funnel", "funnel_check"])]
+    assert rows["certificate_covers"].tolist() == [True] * 4  # NaN or False would differ
+
+
 @pytest.mark.parametrize(
     "args, words",
     [
