@@ -16,7 +16,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from jaxscp import batching
 from jaxscp.config import Scenario, WindAxes
 
 WIND_CLASSES = (
@@ -158,12 +160,16 @@ def sample_wind(
     spec: WindSpec,
     dtype: jnp.dtype = jnp.float64,
 ) -> jax.Array:
-    """Profiles (n, N, P, 3) for sample numbers `indices` (n,), sample i from fold_in(key, i);
-    compiled once per class, profile shape and batch size, whatever w_max and
-    extreme_fraction."""
+    """Profiles (n, N, P, 3) for sample numbers `indices` (n,), sample i from fold_in(key, i),
+    bit for bit whatever the batch (`jaxscp.batching`); compiled once per class, profile
+    shape and batch size, whatever w_max and extreme_fraction."""
     bound = Bound(w_max=float(spec.w_max), extreme_fraction=float(spec.extreme_fraction))
     shape_only = dataclasses.replace(spec, w_max=0.0, extreme_fraction=0.0)
-    return _sample_wind(key, indices, bound, wind_class, shape_only, dtype)
+    rows = None if isinstance(indices, jax.core.Tracer) else batching.padding(len(indices))
+    if rows is None or len(indices) == 0:
+        return _sample_wind(key, indices, bound, wind_class, shape_only, dtype)
+    padded = jnp.asarray(np.asarray(indices)[rows])
+    return _sample_wind(key, padded, bound, wind_class, shape_only, dtype)[: len(indices)]
 
 
 @partial(jax.jit, static_argnames=("wind_class", "spec", "dtype"))

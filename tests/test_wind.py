@@ -3,6 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxscp import batching
 from jaxscp.config import WindAxes, preset
 from jaxscp.wind import PER_INTERVAL, WIND_CLASSES, WindSpec, check_axes, sample_wind
 
@@ -44,12 +45,23 @@ def test_sample_independent_of_batch():
     np.testing.assert_array_equal(
         np.asarray(a), np.asarray(sample_wind(key, jnp.arange(50), "piecewise_substep", sp))
     )
-    # sample i comes from fold_in(key, i): the same profile in any batch (to rounding, as the
-    # vectorised code path can differ with the batch size)
+    # sample i comes from fold_in(key, i): the same profile in any batch
     b = sample_wind(key, jnp.arange(40, 90), "piecewise_substep", sp)
-    np.testing.assert_allclose(np.asarray(a[40:]), np.asarray(b[:10]), rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(np.asarray(a[40:]), np.asarray(b[:10]))
     c = sample_wind(jax.random.key(8), jnp.arange(50), "piecewise_substep", sp)
     assert not np.allclose(a, c)
+
+
+@pytest.mark.parametrize("wind_class", ["sinusoid", "piecewise_substep"])
+def test_a_sample_has_its_bits_in_any_batch(wind_class):
+    """XLA computes a batch of a few sinusoids by other loops than a large one (their last bits
+    differ); small batches run padded (`jaxscp.batching`), so a sample is the same bits alone,
+    in a small batch and in a large unpadded one (of a multiple of 64 samples)."""
+    sp, key = spec(), jax.random.key(3)
+    large = np.asarray(sample_wind(key, jnp.arange(batching.LARGEST + 64), wind_class, sp))
+    for start, n in ((0, 1), (40, 3), (1000, 30)):
+        small = sample_wind(key, jnp.arange(start, start + n), wind_class, sp)
+        np.testing.assert_array_equal(np.asarray(small), large[start : start + n])
 
 
 def test_bang_bang_switches_inside_each_interval():

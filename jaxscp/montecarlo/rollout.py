@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxscp import batching
 from jaxscp.config import ConfigError, Scenario
 from jaxscp.metrics import (
     cylinder_gaps,
@@ -688,6 +689,22 @@ def _fly_batch_jit() -> Callable:
     return jax.jit(_fly_vmapped, static_argnums=(5, 6, 7), compiler_options=options)
 
 
+def _fly_padded(plant, ref, policy, wind, eta0, with_ratio, record, mode):
+    """The vmapped flight of a batch, a small one padded to one of few sizes
+    (`jaxscp.batching`: few programs, and each sample's bits those of a large batch)."""
+    rows = batching.padding(len(wind)) if len(wind) else None
+    if rows is None:
+        return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio, record, mode)
+    n = len(wind)
+    out = _fly_batch_jit()(plant, ref, policy, wind[rows], eta0[rows], with_ratio, record, mode)
+    return _first_rows(out, n)
+
+
+@partial(jax.jit, static_argnums=1)
+def _first_rows(tree: Any, n: int) -> Any:
+    return jax.tree.map(lambda a: a[:n], tree)
+
+
 def fly_batch(
     plant: Plant,
     ref: Reference,
@@ -698,7 +715,7 @@ def fly_batch(
     record: bool = False,
 ) -> SampleMetrics | tuple[SampleMetrics, dict[str, jax.Array]]:
     """`fly` vmapped over samples: wind (n, N, P, 3), eta0 (n, 6); jitted once per shape."""
-    return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio, record, "sampled")
+    return _fly_padded(plant, ref, policy, wind, eta0, with_ratio, record, "sampled")
 
 
 def fly_batch_bounded(
@@ -710,7 +727,7 @@ def fly_batch_bounded(
     with_ratio: bool = False,
 ) -> tuple[SampleMetrics, jax.Array]:
     """`fly_bounded` vmapped over samples; jitted once per shape."""
-    return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio, False, "bounded")
+    return _fly_padded(plant, ref, policy, wind, eta0, with_ratio, False, "bounded")
 
 
 def fly_batch_exact(
@@ -723,7 +740,7 @@ def fly_batch_exact(
 ) -> tuple[SampleMetrics, jax.Array]:
     """`fly_exact` vmapped over samples: metrics and certified lower bounds of the path
     clearance (n,); jitted once per shape."""
-    return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio, False, "exact")
+    return _fly_padded(plant, ref, policy, wind, eta0, with_ratio, False, "exact")
 
 
 def reference(
@@ -1158,7 +1175,6 @@ def _refine(m, pending, exactness, plant, ref, policy, with_ratio) -> int:
     return len(first)
 
 
-@partial(jax.jit, static_argnames=("boundary_fraction",))
 def boundary_deviations(
     key: jax.Array,
     indices: jax.Array,
@@ -1167,7 +1183,17 @@ def boundary_deviations(
     boundary_fraction: float,
 ) -> jax.Array:
     """Initial deviations (n, 6) in E_0 = {eta^T Q0^-1 eta <= 1/c0}: on its boundary for a
-    fraction `boundary_fraction`, uniform inside otherwise; sample i from fold_in(key, i)."""
+    fraction `boundary_fraction`, uniform inside otherwise; sample i from fold_in(key, i),
+    bit for bit whatever the batch (`jaxscp.batching`)."""
+    rows = batching.padding(len(indices)) if len(indices) else None
+    if rows is None:
+        return _boundary_deviations(key, jnp.asarray(indices), Q0, c0, boundary_fraction)
+    padded = jnp.asarray(np.asarray(indices)[rows])
+    return _boundary_deviations(key, padded, Q0, c0, boundary_fraction)[: len(indices)]
+
+
+@jax.jit
+def _boundary_deviations(key, indices, Q0, c0, boundary_fraction):
     L = jnp.linalg.cholesky(Q0) / jnp.sqrt(c0)
 
     def one(i):
@@ -1178,4 +1204,4 @@ def boundary_deviations(
         r = jnp.where(jax.random.uniform(kb) < boundary_fraction, 1.0, r)
         return L @ (r * z)
 
-    return jax.vmap(one)(jnp.asarray(indices))
+    return jax.vmap(one)(indices)
