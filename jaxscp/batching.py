@@ -1,4 +1,5 @@
-"""Batch shapes: a batch of fewer than `LARGEST` samples runs padded to one of a few sizes.
+"""Batch shapes: a batch of fewer than `LARGEST` samples runs padded to one of a few sizes,
+or is computed in blocks of `LARGEST`.
 
 Every batch size is a compiled program of its own, and XLA:CPU computes arrays of only a
 few samples by other loops than large ones, so the same sample may differ in its last bit
@@ -6,11 +7,16 @@ between a batch of 5 and a batch of 500. A small batch runs padded (its first sa
 to the next of 64, 128, ..., `LARGEST`: few programs, and each sample the bits it has in a
 large batch (one whose size is a multiple of 64: the last few samples of other sizes may run
 by a loop of their own too). From `LARGEST` samples on a batch runs as it is (a study's
-chunks: one program per study, nothing copied).
+chunks: one program per study, nothing copied), or, where a program per batch size costs more
+than the copy (the wind sampler), in `blocks` of `LARGEST` samples.
 """
 
 from __future__ import annotations
 
+from functools import partial
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 SMALLEST = 64  # samples
@@ -34,3 +40,17 @@ def padding(n: int) -> np.ndarray | None:
     if size == n:
         return None
     return np.concatenate([np.arange(n), np.zeros(size - n, int)])
+
+
+def blocks(n: int) -> list[np.ndarray]:
+    """Row indices (LARGEST,) of the blocks covering a batch of n >= 1 samples, the last
+    padded with the batch's first sample."""
+    count = -(-n // LARGEST)
+    rows = np.concatenate([np.arange(n), np.zeros(count * LARGEST - n, int)])
+    return list(rows.reshape(count, LARGEST))
+
+
+@partial(jax.jit, static_argnums=1)
+def joined(parts: list[jax.Array], n: int) -> jax.Array:
+    """The first n rows of the blocks' results, stacked."""
+    return jnp.concatenate(parts)[:n]

@@ -160,16 +160,20 @@ def sample_wind(
     spec: WindSpec,
     dtype: jnp.dtype = jnp.float64,
 ) -> jax.Array:
-    """Profiles (n, N, P, 3) for sample numbers `indices` (n,), sample i from fold_in(key, i),
-    bit for bit whatever the batch (`jaxscp.batching`); compiled once per class, profile
-    shape and batch size, whatever w_max and extreme_fraction."""
+    """Profiles (n, N, P, 3) for sample numbers `indices` (n,), sample i from fold_in(key, i):
+    drawn in blocks of `batching.LARGEST` samples, so a sample is the same bits in any batch
+    and one program is compiled per class and profile shape, whatever the batch size, w_max
+    and extreme_fraction."""
     bound = Bound(w_max=float(spec.w_max), extreme_fraction=float(spec.extreme_fraction))
     shape_only = dataclasses.replace(spec, w_max=0.0, extreme_fraction=0.0)
-    rows = None if isinstance(indices, jax.core.Tracer) else batching.padding(len(indices))
-    if rows is None or len(indices) == 0:
+    if isinstance(indices, jax.core.Tracer) or len(indices) == 0:  # inside a trace: as it is
         return _sample_wind(key, indices, bound, wind_class, shape_only, dtype)
-    padded = jnp.asarray(np.asarray(indices)[rows])
-    return _sample_wind(key, padded, bound, wind_class, shape_only, dtype)[: len(indices)]
+    idx = np.asarray(indices)
+    parts = [
+        _sample_wind(key, jnp.asarray(idx[rows]), bound, wind_class, shape_only, dtype)
+        for rows in batching.blocks(len(idx))
+    ]
+    return parts[0] if len(idx) == batching.LARGEST else batching.joined(parts, len(idx))
 
 
 @partial(jax.jit, static_argnames=("wind_class", "spec", "dtype"))

@@ -3,7 +3,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxscp import batching
 from jaxscp.config import WindAxes, preset
 from jaxscp.wind import PER_INTERVAL, WIND_CLASSES, WindSpec, check_axes, sample_wind
 
@@ -52,14 +51,15 @@ def test_sample_independent_of_batch():
     assert not np.allclose(a, c)
 
 
-@pytest.mark.parametrize("wind_class", ["sinusoid", "piecewise_substep"])
+@pytest.mark.parametrize("wind_class", ["sinusoid", "constant"])
 def test_a_sample_has_its_bits_in_any_batch(wind_class):
-    """XLA computes a batch of a few sinusoids by other loops than a large one (their last bits
-    differ); small batches run padded (`jaxscp.batching`), so a sample is the same bits alone,
-    in a small batch and in a large unpadded one (of a multiple of 64 samples)."""
+    """XLA computes a few sinusoids by other loops than many, and a batch of 2,000 constant
+    three-axis winds otherwise than one of 1,024 (their last bits differ); the sampler draws in
+    blocks of 1,024 (`jaxscp.batching`), so a sample is the same bits alone, in a small batch
+    and anywhere in a large one."""
     sp, key = spec(), jax.random.key(3)
-    large = np.asarray(sample_wind(key, jnp.arange(batching.LARGEST + 64), wind_class, sp))
-    for start, n in ((0, 1), (40, 3), (1000, 30)):
+    large = np.asarray(sample_wind(key, jnp.arange(2500), wind_class, sp))
+    for start, n in ((0, 1), (40, 3), (1000, 30), (1500, 1000), (0, 2048)):
         small = sample_wind(key, jnp.arange(start, start + n), wind_class, sp)
         np.testing.assert_array_equal(np.asarray(small), large[start : start + n])
 
