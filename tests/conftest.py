@@ -89,23 +89,26 @@ def section_context(study, nominal, out, resources=None, **options):
     )
 
 
-# The default run spreads whole files over two processes (`--dist loadfile`), handing them out
-# in collection order: the files that take longest (mostly XLA compiling their kernels) go
-# first, so that neither process is left with a long file at the end. Order only; every test
-# runs as before.
+# The default run spreads whole files over three processes (`--dist loadfile`), handing them
+# out in collection order: the files that take longest (mostly XLA compiling their kernels) go
+# first, so that no process is left with a long file at the end. Order only; every test runs
+# as before.
 LONGEST_FIRST = (
     "test_montecarlo_exact.py",
-    "test_montecarlo.py",
-    "test_batched_receding.py",
     "test_replay.py",
     "test_montecarlo_receding.py",
-    "test_importance.py",
-    "test_montecarlo_section.py",
+    "test_montecarlo.py",
     "test_api.py",
-    "test_drag.py",
+    "test_batched_receding.py",
     "test_montecarlo_tracking.py",
+    "test_montecarlo_figures.py",
+    "test_cli.py",
+    "test_importance.py",
+    "test_funnel.py",
+    "test_drag.py",
+    "test_montecarlo_section.py",
     "test_falsify.py",
-    "test_batched.py",
+    "test_strategies.py",
 )
 
 
