@@ -1183,9 +1183,10 @@ def boundary_deviations(
     boundary_fraction: float,
 ) -> jax.Array:
     """Initial deviations (n, 6) in E_0 = {eta^T Q0^-1 eta <= 1/c0}: on its boundary for a
-    fraction `boundary_fraction`, uniform inside otherwise; sample i from fold_in(key, i),
-    bit for bit whatever the batch (`jaxscp.batching`)."""
-    rows = batching.padding(len(indices)) if len(indices) else None
+    fraction `boundary_fraction`, uniform inside otherwise; sample i from fold_in(key, i), a
+    small batch padded (`jaxscp.batching`) so that its samples have their large-batch bits."""
+    traced = isinstance(indices, jax.core.Tracer)
+    rows = batching.padding(len(indices)) if len(indices) and not traced else None
     if rows is None:
         return _boundary_deviations(key, jnp.asarray(indices), Q0, c0, boundary_fraction)
     padded = jnp.asarray(np.asarray(indices)[rows])
