@@ -13,7 +13,9 @@ than the copy (the wind sampler), in `blocks` of `LARGEST` samples.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +42,22 @@ def padding(n: int) -> np.ndarray | None:
     if size == n:
         return None
     return np.concatenate([np.arange(n), np.zeros(size - n, int)])
+
+
+def padded(f: Callable[..., Any], *arrays: Any) -> Any:
+    """f(*arrays) of a batch (the arrays' first axis) run at its padded size: the first n
+    rows of every result f gives for the padded arrays."""
+    n = len(arrays[0])
+    rows = padding(n) if n else None
+    if rows is None:
+        return f(*arrays)
+    return first_rows(f(*(a[rows] for a in arrays)), n)
+
+
+@partial(jax.jit, static_argnums=1)
+def first_rows(tree: Any, n: int) -> Any:
+    """The first n rows of every array in a pytree."""
+    return jax.tree.map(lambda a: a[:n], tree)
 
 
 def blocks(n: int) -> list[np.ndarray]:

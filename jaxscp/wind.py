@@ -16,7 +16,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxscp import batching
 from jaxscp.config import Scenario, WindAxes
@@ -166,11 +165,11 @@ def sample_wind(
     and extreme_fraction."""
     bound = Bound(w_max=float(spec.w_max), extreme_fraction=float(spec.extreme_fraction))
     shape_only = dataclasses.replace(spec, w_max=0.0, extreme_fraction=0.0)
-    if isinstance(indices, jax.core.Tracer) or len(indices) == 0:  # inside a trace: as it is
-        return _sample_wind(key, indices, bound, wind_class, shape_only, dtype)
-    idx = np.asarray(indices)
+    idx = jnp.asarray(indices)
+    if len(idx) == 0:
+        return _sample_wind(key, idx, bound, wind_class, shape_only, dtype)
     parts = [
-        _sample_wind(key, jnp.asarray(idx[rows]), bound, wind_class, shape_only, dtype)
+        _sample_wind(key, idx[rows], bound, wind_class, shape_only, dtype)
         for rows in batching.blocks(len(idx))
     ]
     return parts[0] if len(idx) == batching.LARGEST else batching.joined(parts, len(idx))

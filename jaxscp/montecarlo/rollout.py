@@ -692,17 +692,11 @@ def _fly_batch_jit() -> Callable:
 def _fly_padded(plant, ref, policy, wind, eta0, with_ratio, record, mode):
     """The vmapped flight of a batch, a small one padded to one of few sizes
     (`jaxscp.batching`: few programs, and each sample's bits those of a large batch)."""
-    rows = batching.padding(len(wind)) if len(wind) else None
-    if rows is None:
+
+    def fly(wind, eta0):
         return _fly_batch_jit()(plant, ref, policy, wind, eta0, with_ratio, record, mode)
-    n = len(wind)
-    out = _fly_batch_jit()(plant, ref, policy, wind[rows], eta0[rows], with_ratio, record, mode)
-    return _first_rows(out, n)
 
-
-@partial(jax.jit, static_argnums=1)
-def _first_rows(tree: Any, n: int) -> Any:
-    return jax.tree.map(lambda a: a[:n], tree)
+    return batching.padded(fly, wind, eta0)
 
 
 def fly_batch(
@@ -1185,12 +1179,11 @@ def boundary_deviations(
     """Initial deviations (n, 6) in E_0 = {eta^T Q0^-1 eta <= 1/c0}: on its boundary for a
     fraction `boundary_fraction`, uniform inside otherwise; sample i from fold_in(key, i), a
     small batch padded (`jaxscp.batching`) so that its samples have their large-batch bits."""
-    traced = isinstance(indices, jax.core.Tracer)
-    rows = batching.padding(len(indices)) if len(indices) and not traced else None
-    if rows is None:
-        return _boundary_deviations(key, jnp.asarray(indices), Q0, c0, boundary_fraction)
-    padded = jnp.asarray(np.asarray(indices)[rows])
-    return _boundary_deviations(key, padded, Q0, c0, boundary_fraction)[: len(indices)]
+
+    def draw(indices):
+        return _boundary_deviations(key, indices, Q0, c0, boundary_fraction)
+
+    return batching.padded(draw, jnp.asarray(indices))
 
 
 @jax.jit
