@@ -414,17 +414,31 @@ def _one_host_device_per_core() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}"
 
 
+def cache_root() -> str | None:
+    """Where the CLI keeps what it compiled: $JAXSCP_CACHE_DIR, else $XDG_CACHE_HOME/jaxscp
+    (~/.cache/jaxscp); None with JAXSCP_CACHE_DIR=off."""
+    root = os.environ.get("JAXSCP_CACHE_DIR")
+    if root == "off":
+        return None
+    if root:
+        return root
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxscp")
+
+
+def _use_cvxpy_cache() -> None:
+    """Compiled cvxpy problems kept in <cache root>/cvxpy (`jaxscp.cvxpy_cache`): the root is
+    exported as JAXSCP_CACHE_DIR, where the library and the processes it starts read it."""
+    os.environ["JAXSCP_CACHE_DIR"] = cache_root() or "off"
+
+
 def _compilation_cache(jax: ModuleType) -> None:
-    """Keep compiled XLA programs between runs (a study's second run skips most compilation):
-    in $JAXSCP_CACHE_DIR, else $XDG_CACHE_HOME/jaxscp/xla (~/.cache/jaxscp/xla);
-    JAXSCP_CACHE_DIR=off disables it, and a JAX_COMPILATION_CACHE_DIR of the user's wins."""
-    folder = os.environ.get("JAXSCP_CACHE_DIR")
-    if folder == "off" or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    """Keep compiled XLA programs between runs (a study's second run skips most compilation)
+    in <cache root>/xla; a JAX_COMPILATION_CACHE_DIR of the user's wins."""
+    root = cache_root()
+    if root is None or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return
-    if not folder:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        folder = os.path.join(base, "jaxscp", "xla")
-    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_compilation_cache_dir", os.path.join(root, "xla"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
@@ -434,14 +448,15 @@ def _configure_jax(jax: ModuleType) -> None:
 
 
 def _set_up_jax() -> None:
-    """float64, one host device per core, the compilation cache, applied when JAX is first
-    imported: a command or study that computes nothing with JAX (a nominal-only study, say)
-    never loads it. JAX picks its platform as usual (JAX_PLATFORMS, else an accelerator when
-    its plugin is installed, else the CPU); its probing of absent platforms logs at info
-    level, which the command does not print."""
+    """The cvxpy cache; float64, one host device per core and the compilation cache, applied
+    when JAX is first imported: a command or study that computes nothing with JAX (a
+    nominal-only study, say) never loads it. JAX picks its platform as usual (JAX_PLATFORMS,
+    else an accelerator when its plugin is installed, else the CPU); its probing of absent
+    platforms logs at info level, which the command does not print."""
     from jaxscp.deferred import import_cvxpy, on_jax_import
 
     _one_host_device_per_core()
+    _use_cvxpy_cache()
     on_jax_import(_configure_jax)
     import_cvxpy()
 

@@ -10,12 +10,21 @@ import cvxpy as cp
 import numpy as np
 import pandas as pd
 
+from jaxscp import cvxpy_cache
 from jaxscp.config import Scenario, ScpConfig
 from jaxscp.dynamics import NU, NX
 from jaxscp.subproblem import Lowered, form, lower
 from jaxscp.trajectory import Trajectory
 
 ACCEPTED_STATUSES = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+# cvxpy's COO backend compiles these problems in half the SciPy backend's time, to the same
+# cone program bit for bit.
+CANON_BACKEND = cp.COO_CANON_BACKEND
+# ConvexSubproblem's Variables and Parameters, which a compiled problem carries with it.
+_HANDLES = (
+    "X", "U", "nu_dyn", "x_ref", "u_ref", "x_init", "x_final", "u_init", "u_final", "z",
+    "obs_a", "obs_b", "wall_a", "wall_b",
+)  # fmt: skip
 
 
 class ScpError(RuntimeError):
@@ -197,9 +206,17 @@ class ConvexSubproblem:
             if f.tilt_max_deg is not None:
                 cons.append(sigma * np.cos(np.deg2rad(f.tilt_max_deg)) <= U[:, 2])
         self.X, self.U, self.nu_dyn = X, U, nu_dyn
-        self.problem = cp.Problem(cp.Minimize(cost), cons)
-        if not self.problem.is_dcp(dpp=True):
+        problem = cp.Problem(cp.Minimize(cost), cons)
+        if not problem.is_dcp(dpp=True):
             raise AssertionError("SCP subproblem is not DPP")
+        # Compiled now, or loaded compiled with its own Variables and Parameters.
+        self.problem, handles = cvxpy_cache.compiled(
+            problem,
+            {name: getattr(self, name) for name in _HANDLES},
+            solver=config.solver,
+            canon_backend=CANON_BACKEND,
+        )
+        vars(self).update(handles)
 
     def lower(self, segment: Segment, reference: Trajectory) -> Lowered:
         """`segment`'s subproblem linearised about `reference`, as data."""
@@ -234,7 +251,7 @@ class ConvexSubproblem:
         """Solve with the configured solver; returns (status, wall seconds)."""
         t0 = time.perf_counter()
         try:
-            self.problem.solve(solver=self.config.solver, canon_backend=cp.SCIPY_CANON_BACKEND)
+            self.problem.solve(solver=self.config.solver, canon_backend=CANON_BACKEND)
         except cp.SolverError as err:
             return f"solver_error: {err}".splitlines()[0], time.perf_counter() - t0
         return str(self.problem.status), time.perf_counter() - t0

@@ -5,20 +5,22 @@ from pathlib import Path
 for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")  # as the CLI: results independent of the core count
 
-# Compiled XLA programs are kept between test runs, as the CLI keeps them between studies:
-# most of a default run is XLA compiling the same programs again. The folder is the rootdir's
-# .pytest_cache/jaxscp-xla (JAXSCP_TEST_XLA_CACHE names another, "off" disables it); set
-# before JAX is imported, so the processes the tests start (the CLI, pool workers) share it,
-# with a size bound, which makes JAX lock the folder while it reads or writes an entry.
-_XLA_CACHE = os.environ.get("JAXSCP_TEST_XLA_CACHE") or str(
-    Path(__file__).resolve().parent.parent / ".pytest_cache" / "jaxscp-xla"
+# Compiled XLA programs and cvxpy problems are kept between test runs, as the CLI keeps them
+# between studies: most of a default run is compiling the same programs again. The folder is
+# the rootdir's .pytest_cache/jaxscp (JAXSCP_TEST_CACHE names another, "off" disables both);
+# set before JAX is imported, so the processes the tests start (the CLI, pool workers) share
+# it. The XLA programs have a size bound, which makes JAX lock the folder while it reads or
+# writes an entry (without filelock, no XLA cache).
+_CACHE = os.environ.get("JAXSCP_TEST_CACHE") or str(
+    Path(__file__).resolve().parent.parent / ".pytest_cache" / "jaxscp"
 )
+os.environ.setdefault("JAXSCP_CACHE_DIR", _CACHE)  # "off": the CLI under test keeps nothing
 if (
-    _XLA_CACHE != "off"
+    _CACHE != "off"
     and "JAX_COMPILATION_CACHE_DIR" not in os.environ
-    and importlib.util.find_spec("filelock")  # the lock; without it, no cache
+    and importlib.util.find_spec("filelock")
 ):
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(_CACHE, "xla")
     os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))  # bytes
     # every program, however quick to compile: a default run compiles some hundred of 10-100 ms
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
@@ -28,7 +30,6 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
-os.environ.setdefault("JAXSCP_CACHE_DIR", "off")  # the CLI under test writes no user cache
 
 
 @pytest.fixture(scope="session")

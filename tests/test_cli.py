@@ -392,7 +392,7 @@ class _Jax:
 @pytest.mark.parametrize(
     "env, expected",
     [
-        ({"JAXSCP_CACHE_DIR": "/somewhere"}, "/somewhere"),
+        ({"JAXSCP_CACHE_DIR": "/somewhere"}, "/somewhere/xla"),
         ({"XDG_CACHE_HOME": "/xdg"}, "/xdg/jaxscp/xla"),
         ({"JAXSCP_CACHE_DIR": "off"}, None),
         ({"JAX_COMPILATION_CACHE_DIR": "/theirs"}, None),  # JAX reads the user's own setting

@@ -104,7 +104,6 @@ def test_a_nominal_study_loads_neither_jax_nor_dask(tmp_path):
 
 
 def test_jax_is_set_up_and_trajectories_registered_when_it_is_first_imported(tmp_path):
-    cache = tmp_path / "xla"
     out = _python(
         "import sys\n"
         "from jaxscp import cli\n"
@@ -121,11 +120,11 @@ def test_jax_is_set_up_and_trajectories_registered_when_it_is_first_imported(tmp
         "print(len(jax.tree_util.tree_leaves(t)), jax.config.jax_enable_x64, seen)\n"
         "print(jax.config.jax_compilation_cache_dir)\n"
         "print(jax.numpy.zeros(1).dtype, type(jax.jit(lambda t: t).__call__(t)).__name__)\n",
-        JAXSCP_CACHE_DIR=str(cache),
+        JAXSCP_CACHE_DIR=str(tmp_path),
     )
     lines = out.splitlines()
     assert lines[0] == "3 True ['first', 'after']"
-    assert lines[1] == str(cache)
+    assert lines[1] == str(tmp_path / "xla")
     assert lines[2] == "float64 Trajectory"
 
 

@@ -108,6 +108,7 @@ def test_subproblem_with_thrust_and_tilt_is_dpp(paper):
 def test_engine_compiles_once_and_reuses_the_problem(paper, monkeypatch):
     """Every SCP iteration of two full solves goes through cvxpy's cached parametric program:
     the reduction chain is applied (a compilation) exactly once."""
+    monkeypatch.setenv("JAXSCP_CACHE_DIR", "off")  # compiled here, not loaded compiled
     compilations = []
     original = SolvingChain.apply
 

@@ -23,6 +23,7 @@ import pandas as pd
 import scipy.special
 
 from jaxscp.config import ConfigError, Scenario, wind_directions
+from jaxscp.cvxpy_cache import compiled
 from jaxscp.dynamics import foh_map, intra_interval_maps, zoh_map
 from jaxscp.executor import cpu_count
 from jaxscp.funnel.certificate import Certificate, certify
@@ -262,7 +263,13 @@ class FunnelProblem:
             obj = cfg.w_c * c[0] - cfg.w_q * cp.log_det(Q[0]) + cfg.w_nu * cp.sum(nu)
         else:
             obj = cfg.w_nu * cp.sum(nu) - cfg.w_c * cp.sum(c)
-        self.problem = cp.Problem(cp.Minimize(obj), cons)
+        # Compiled now, or loaded compiled with its own Variables and Parameters.
+        self.problem, (self.lam, self.F, self.Q, self.Y, self.c, self.between_gap2) = compiled(
+            cp.Problem(cp.Minimize(obj), cons),
+            (self.lam, self.F, self.Q, self.Y, self.c, self.between_gap2),
+            solver=cfg.solver,
+            solver_opts={},
+        )
 
     def set_wind(self, w_max: float) -> bool:
         """Set the wind bound; False when the wind alone reaches an obstacle between nodes."""

@@ -18,6 +18,7 @@ import cvxpy as cp
 import numpy as np
 
 from jaxscp.config import Scenario
+from jaxscp.cvxpy_cache import compiled
 from jaxscp.dynamics import continuous_matrices, zoh_map
 from jaxscp.funnel.synthesis import (
     ACCEPTED,
@@ -100,9 +101,11 @@ def thesis_funnel(
         )
         cons.append(0.5 * (H + H.T) << 0)
         cons.append(Q[k + 1] >> BETA * Q[k])
-    problem = cp.Problem(cp.Maximize(c[0]), cons)
     t0 = time.perf_counter()
-    try:
+    try:  # compiled now, or loaded compiled with its own Variables
+        problem, (Q, Y, c) = compiled(
+            cp.Problem(cp.Maximize(c[0]), cons), (Q, Y, c), solver=cfg.solver
+        )
         problem.solve(solver=cfg.solver)
         status = problem.status
     except cp.error.SolverError as err:
