@@ -591,7 +591,7 @@ def _command(args: argparse.Namespace) -> int:
     from jaxscp import schema
     from jaxscp.config import ConfigError
     from jaxscp.scp import ScpError
-    from jaxscp.study import RunOptions, StudyFailed, run_study
+    from jaxscp.study import RunOptions, StudyFailed, run_study, start_worker
 
     try:
         if args.command == "check":
@@ -602,15 +602,18 @@ def _command(args: argparse.Namespace) -> int:
             else:
                 print(schema.text([schema.find(args.table)] if args.table else None), end="")
         elif args.command == "run":
-            study = _load(args.study)
-            check_results_root(args.results)
-            options = RunOptions(
-                samples_csv=args.samples_csv,
-                progress=not (args.no_progress or args.quiet),
-                scheduler=args.scheduler,
-                background=True,
-            )
-            folder = run_study(study, args.results, options)
+            # The process for the strategies' flights imports while this one loads the study.
+            with start_worker(args.study) or contextlib.nullcontext() as worker:
+                study = _load(args.study)
+                check_results_root(args.results)
+                options = RunOptions(
+                    samples_csv=args.samples_csv,
+                    progress=not (args.no_progress or args.quiet),
+                    scheduler=args.scheduler,
+                    background=True,
+                    worker=worker,
+                )
+                folder = run_study(study, args.results, options)
             print(f"wrote {folder}")
         elif args.command == "replay":
             from jaxscp.montecarlo.replay import ADVERSARIAL, write_replay

@@ -11,6 +11,7 @@ import os
 import re
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Protocol
@@ -26,6 +27,28 @@ def cpu_count() -> int:
     if hasattr(os, "sched_getaffinity"):
         return len(os.sched_getaffinity(0))
     return os.cpu_count() or 1
+
+
+def idle_cores(window: float = 0.05) -> float:
+    """Cores idle over the next `window` seconds, machine-wide, at most `cpu_count()`: from
+    /proc/stat where there is one, else the cores less the 1-minute load average."""
+    try:
+        before = _cpu_ticks()
+        time.sleep(window)
+        after = _cpu_ticks()
+    except (OSError, ValueError, IndexError):
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+        return max(0.0, cpu_count() - load)
+    idle, total = after[0] - before[0], after[1] - before[1]
+    machine = os.cpu_count() or 1
+    return min(float(cpu_count()), machine * idle / total) if total > 0 else float(cpu_count())
+
+
+def _cpu_ticks() -> tuple[int, int]:
+    """(idle + iowait, all) clock ticks of every core since boot (Linux)."""
+    with open("/proc/stat") as f:
+        fields = [int(v) for v in f.readline().split()[1:9]]  # user .. steal; guests are in user
+    return fields[3] + fields[4], sum(fields)
 
 
 def check_address(address: str, field: str = "scheduler") -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -140,13 +141,10 @@ def nominal_figures(scenario: Scenario, nominal: Trajectory, folder: Path) -> No
 
 
 def flights_figure(
-    scenario: Scenario,
-    paths: Mapping[str, np.ndarray],
-    file: Path,
-    title: str,
-    margin: float = 0.0,
-) -> None:
-    """Several flights' paths (label -> (M, 3) positions) over the obstacles, x-y and x-z."""
+    scenario: Scenario, paths: Mapping[str, np.ndarray], title: str, margin: float = 0.0
+) -> bytes:
+    """Several flights' paths (label -> (M, 3) positions) over the obstacles, x-y and x-z, as
+    PNG."""
     fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
     for ax, plane, j in ((axes[0], "xy", 1), (axes[1], "xz", 2)):
         draw_obstacles(ax, scenario, plane, margin)
@@ -156,5 +154,7 @@ def flights_figure(
     axes[0].set_title(title)
     axes[0].legend(loc="upper left", fontsize=7, ncol=2)
     fig.tight_layout()
-    fig.savefig(file, dpi=130)
+    png = io.BytesIO()
+    fig.savefig(png, dpi=130, format="png")
     plt.close(fig)
+    return png.getvalue()

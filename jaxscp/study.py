@@ -19,7 +19,7 @@ import time
 import tomllib
 import warnings
 from collections.abc import Mapping
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -54,6 +54,10 @@ SECTIONS: dict[str, str] = {
     "rare_events": "jaxscp.montecarlo.rare_events",
 }
 
+
+# Sections whose module has `precompute(study, cfg)`: work a study can start in another
+# process (`Worker`) while this one works on the other sections.
+PRECOMPUTED = ("strategies",)
 
 # Sections that read the `[wind]` table, and its fields -> the section config's field names.
 WIND_SECTIONS = ("funnel", "montecarlo")
@@ -101,6 +105,7 @@ class RunOptions:
     # sections with `precompute` start it in a spawned process (the calling script needs the
     # `if __name__ == "__main__":` guard); the CLI sets it
     background: bool = False
+    worker: Worker | None = None  # a process started ahead for it (`start_worker`)
 
     def __post_init__(self) -> None:
         if self.scheduler:
@@ -379,13 +384,14 @@ def _write_results(study: Study, tmp: Path, options: RunOptions, resources: dict
 
     t_start = time.perf_counter()
     with contextlib.ExitStack() as stack:
-        background = {
-            key: stack.enter_context(_Background(key, study, cfg))
-            for key, cfg in study.sections.items()
-            if options.background
-            and hasattr(section_module(key), "precompute")
-            and _worth_a_process(study)
-        }
+        background = {}
+        ahead = options.worker  # started before the study was loaded: already judged worth it
+        for key, cfg in study.sections.items():
+            if key in PRECOMPUTED and (ahead is not None or options.background):
+                if ahead is None and not _worth_a_process(study):
+                    continue
+                worker, ahead = ahead or Worker(), None
+                background[key] = stack.enter_context(_Background(key, study, cfg, worker))
         engine = ScpEngine(study.scenario, study.scp)
         segment = nominal_segment(study.scenario)
         t0 = time.perf_counter()
@@ -449,11 +455,69 @@ def _write_results(study: Study, tmp: Path, options: RunOptions, resources: dict
 
 def _worth_a_process(study: Study) -> bool:
     """Whether a section's precompute pays for its own process: the study has other sections
-    to overlap it with, and a core is idle (on busy cores the process only adds its start)."""
-    from jaxscp.executor import cpu_count
+    to overlap it with, and a core is idle besides this process's (on busy cores the process
+    only adds its start)."""
+    return len(study.sections) > 1 and _cores_to_spare()
 
-    idle = cpu_count() - os.getloadavg()[0] >= 1.0 if hasattr(os, "getloadavg") else False
-    return len(study.sections) > 1 and idle
+
+def _cores_to_spare() -> bool:
+    from jaxscp.executor import idle_cores
+
+    return idle_cores() >= 1.5
+
+
+def start_worker(path: Path) -> Worker | None:
+    """The process for the precompute of the study file at `path`, started now so that it
+    imports while this process loads the study (`RunOptions.worker`); None where the study
+    has no section to overlap it with, no core is idle, or the file does not parse (loading
+    it says why)."""
+    try:
+        keys = set(tomllib.loads(Path(path).read_text(encoding="utf-8")))
+    except (OSError, ValueError):  # TOMLDecodeError and UnicodeDecodeError are ValueErrors
+        return None
+    sections = [key for key in SECTIONS if key in keys]
+    ahead = [key for key in sections if key in PRECOMPUTED]
+    if len(sections) < 2 or not ahead or not _cores_to_spare():
+        return None
+    return Worker(SECTIONS[ahead[0]]).start()
+
+
+class Worker:
+    """One spawned process (JAX is not fork-safe) for a section's precompute, importing
+    `module` (and `jaxscp.study`) as it starts. It starts at `start` or at the first
+    `submit`; `close` stops it if it is still busy, and waits for it."""
+
+    def __init__(self, module: str | None = None):
+        self._pool = ProcessPoolExecutor(
+            1,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=importlib.import_module,
+            initargs=(module or __name__,),
+        )
+        self._futures: list[Future] = []
+
+    def start(self) -> Worker:
+        self.submit(int)
+        return self
+
+    def submit(self, fn: Any, *args: Any) -> Future:
+        from jaxscp.executor import sigint_held_from_children
+
+        with sigint_held_from_children():  # Ctrl-C reaches this process, which stops the worker
+            self._futures.append(self._pool.submit(fn, *args))
+        return self._futures[-1]
+
+    def close(self) -> None:
+        if not all(f.done() for f in self._futures):  # a failure or an interrupt: stop it now
+            for process in list(self._pool._processes.values()):  # (no public handle)
+                process.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> Worker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 # A record held for replay: a Python warning, or a log record.
@@ -527,24 +591,20 @@ JAX_SETTINGS = (
 
 
 class _Background:
-    """`_precompute` for one section in a spawned process (JAX is not fork-safe), started on
-    entering; the process is stopped on leaving if it has not finished."""
+    """`_precompute` for one section in `worker`, submitted on entering; the worker is closed
+    on leaving (stopped if it has not finished)."""
 
-    def __init__(self, key: str, study: Study, cfg: Any):
-        self.key, self.study, self.cfg = key, study, cfg
+    def __init__(self, key: str, study: Study, cfg: Any, worker: Worker):
+        self.key, self.study, self.cfg, self.worker = key, study, cfg, worker
 
     def __enter__(self) -> _Background:
         import jax
 
-        from jaxscp.executor import sigint_held_from_children
-
         settings = {name: getattr(jax.config, name) for name in JAX_SETTINGS}
         level = logging.getLogger("jaxscp").getEffectiveLevel()
-        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-        with sigint_held_from_children():  # Ctrl-C reaches this process, which stops the worker
-            self._future = self._pool.submit(
-                _precompute, self.key, self.study, self.cfg, settings, level
-            )
+        self._future = self.worker.submit(
+            _precompute, self.key, self.study, self.cfg, settings, level
+        )
         return self
 
     def result(self, said: list[Said]) -> Any:
@@ -565,10 +625,7 @@ class _Background:
         return value
 
     def __exit__(self, *exc: object) -> None:
-        if not self._future.done():  # a failure or an interrupt here: stop the worker now
-            for process in list(self._pool._processes.values()):  # (no public handle)
-                process.terminate()
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        self.worker.close()
 
 
 def obstacle_hint(scenario: Scenario, margin: float) -> str:

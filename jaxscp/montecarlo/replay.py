@@ -295,12 +295,8 @@ def write_replay(
             f"{strategy}, {wind_class} sample {sample}: min clearance "
             f"{r.metrics['min_clearance_path']:.4f} m"
         )
-        plotting.flights_figure(
-            study.scenario,
-            {"nominal": np.asarray(result.trajectory.x)[:, :3], strategy: r.path},
-            tmp / "path.png",
-            title,
-        )
+        paths = {"nominal": np.asarray(result.trajectory.x)[:, :3], strategy: r.path}
+        (tmp / "path.png").write_bytes(plotting.flights_figure(study.scenario, paths, title))
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)

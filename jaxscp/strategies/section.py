@@ -136,10 +136,34 @@ def fly_all(ctx: Any, cfg: StrategiesConfig, gains: np.ndarray) -> dict[str, Fli
 
 @dataclass(frozen=True, kw_only=True)
 class Flown:
-    """The flights `precompute` made, and the nominal they were flown about."""
+    """The flights `precompute` made, their figures, and the nominal they were flown about."""
 
     nominal: Trajectory | None  # None: the nominal did not converge
     flights: dict[str, Flight]
+    figures: dict[str, bytes]  # file name -> PNG
+
+
+def wind_label(cfg: StrategiesConfig, scenario: Scenario) -> str:
+    return "[" + " ".join(f"{w:g}" for w in cfg.wind) + f"] {scenario.wind_channel}"
+
+
+def figures(scenario: Scenario, cfg: StrategiesConfig, flights: dict[str, Flight]) -> dict:
+    """The section's figures (file name -> PNG): every path together, then each strategy's
+    beside the nominal's."""
+    from jaxscp.plotting import flights_figure
+
+    label = wind_label(cfg, scenario)
+    drawn = {}
+    paths = {name: f.path for name, f in flights.items()}
+    drawn["strategies_xy.png"] = flights_figure(scenario, paths, f"All strategies, wind {label}")
+    for name in cfg.names:
+        drawn[f"strategy_{name}.png"] = flights_figure(
+            scenario,
+            {"nominal (no wind)": flights["nominal"].path, name: flights[name].path},
+            f"{name}, wind {label}",
+            margin=cfg.tracking_margin if registry.STRATEGIES[name].margin else 0.0,
+        )
+    return drawn
 
 
 def precompute(study: Any, cfg: StrategiesConfig) -> Flown:
@@ -151,12 +175,11 @@ def precompute(study: Any, cfg: StrategiesConfig) -> Flown:
     engine = ScpEngine(study.scenario, study.scp)
     result = engine.solve(nominal_segment(study.scenario))
     if not result.converged:  # the run's own nominal solve reports it
-        return Flown(nominal=None, flights={})
+        return Flown(nominal=None, flights={}, figures={})
     ctx = SimpleNamespace(study=study, nominal=result.trajectory, engine=engine)
-    gains = tracking_gains(study.scenario, study.lqr)
+    flights = fly_all(ctx, cfg, tracking_gains(study.scenario, study.lqr))
     return Flown(
-        nominal=result.trajectory,
-        flights=fly_all(ctx, cfg, gains),
+        nominal=result.trajectory, flights=flights, figures=figures(study.scenario, cfg, flights)
     )
 
 
@@ -167,27 +190,25 @@ def _same_nominal(a: Trajectory | None, b: Trajectory) -> bool:
 
 
 def run(ctx: Any, cfg: StrategiesConfig) -> dict:
-    from jaxscp.plotting import flights_figure
-
     scenario = ctx.study.scenario
     gains = tracking_gains(scenario, ctx.study.lqr)
     ctx.shared["lqr_gains"] = gains
-    channel = scenario.wind_channel
-    wind_label = "[" + " ".join(f"{w:g}" for w in cfg.wind) + f"] {channel}"
+    label = wind_label(cfg, scenario)
 
     flown = ctx.precomputed.get("strategies")
     if flown is not None and _same_nominal(flown.nominal, ctx.nominal):
-        flights = flown.flights
+        flights, drawn = flown.flights, flown.figures
     else:
         if flown is not None:
             log.warning("strategies: flights made in another process dropped (other nominal)")
         flights = fly_all(ctx, cfg, gains)
+        drawn = figures(scenario, cfg, flights)
     folder = ctx.out_dir / "trajectories"
     folder.mkdir()
     rows = [flight_row("nominal", "none", flights["nominal"], scenario)]
     for name in cfg.names:
         flight = flights[name]
-        rows.append(flight_row(name, wind_label, flight, scenario))
+        rows.append(flight_row(name, label, flight, scenario))
         if flight.status != "ok":
             log.warning("%s: %s", name, flight.status)
         log.info(
@@ -205,23 +226,11 @@ def run(ctx: Any, cfg: StrategiesConfig) -> dict:
     table = pd.DataFrame(rows, columns=list(ROW_COLUMNS))
     table.to_csv(ctx.out_dir / "strategies.csv", index=False, float_format="%.6g")
 
-    figures = ctx.out_dir / "figures"
-    paths = {name: f.path for name, f in flights.items()}
-    flights_figure(
-        scenario, paths, figures / "strategies_xy.png", f"All strategies, wind {wind_label}"
-    )
-    for name in cfg.names:
-        margin = cfg.tracking_margin if registry.STRATEGIES[name].margin else 0.0
-        flights_figure(
-            scenario,
-            {"nominal (no wind)": flights["nominal"].path, name: flights[name].path},
-            figures / f"strategy_{name}.png",
-            f"{name}, wind {wind_label}",
-            margin=margin,
-        )
+    for file, png in drawn.items():
+        (ctx.out_dir / "figures" / file).write_bytes(png)
     failures = {r["strategy"]: r["status"] for r in rows if r["status"] != "ok"}
     return {
-        "wind": wind_label,
+        "wind": label,
         "wall_s_per_strategy": {name: f.wall_s for name, f in flights.items()},
         "failures": failures,
     }
