@@ -81,8 +81,10 @@ def compiled(
         else:
             found = _load(place / f"{key}.pkl", key)
             if found is not None:
+                log.debug("cvxpy cache: loaded %s", key)
                 return found
     problem.get_problem_data(solver, canon_backend=canon_backend, solver_opts=solver_opts)
+    log.debug("cvxpy cache: compiled %s", key or "a problem not kept")
     if key is not None:
         _store(place, key, (problem, handles))
     return problem, handles

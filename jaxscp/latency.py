@@ -1,21 +1,22 @@
-"""`jaxscp bench --latency`: how long a user waits for a nominal plan from the shell.
+"""`jaxscp bench --latency`: how long a user waits for a nominal plan, and for the paper
+study, from the shell.
 
-Whole processes of `jaxscp run studies/nominal.toml` (the paper scenario, no sections), timed
-from spawn to exit (wall time, and CPU time, user + system, which other load on the machine
-inflates less): the median of `repeats` runs after a warm-up, with the XLA compilation cache
-warm and with it off, against the SCP solve those runs report (the baseline measured in the
-same run). One more process, run with `python -X importtime` and counting JAX's
-compilation events, gives the time spent importing (in all, and per heavy package) and how
-many XLA programs the study compiles; whether it loaded JAX, dask, pandas or matplotlib is a
+Whole processes of `jaxscp run studies/nominal.toml` (the paper scenario, no sections) and of
+`jaxscp run studies/paper.toml` (nominal, strategies, funnel), timed from spawn to exit (wall
+time, and CPU time, user + system, which other load on the machine inflates less): the median
+of `repeats` runs after a warm-up, with the compilation caches (XLA programs, cvxpy problems)
+warm and with them off, against the nominal SCP solve those runs report (the baseline
+measured in the same run). One more process per study, run with `python -X importtime` and
+counting JAX's compilation events and `jaxscp.cvxpy_cache`'s log, gives the time spent
+importing (in all, and per heavy package) and how many XLA programs and cvxpy problems the
+study compiles (or loads compiled); whether it loaded JAX, dask, pandas or matplotlib is a
 row each. Rows go to RESULTS/bench/latency.csv in the columns of bench.csv.
-
-This module imports only the standard library until it writes the table, so the processes it
-instruments are the command's own.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import resource
 import statistics
@@ -28,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 NOMINAL_STUDY = Path(__file__).resolve().parent.parent / "studies" / "nominal.toml"
+PAPER_STUDY = NOMINAL_STUDY.with_name("paper.toml")  # nominal, strategies, funnel
 COLUMNS = ["name", "value", "unit", "baseline", "baseline_value", "ratio"]
 
 # packages whose import a nominal plan should not pay for, or pays the most for
@@ -69,11 +71,23 @@ def instrumented_main(argv: Sequence[str] | None = None) -> int:
         jax.monitoring.register_event_duration_secs_listener(count)
 
     on_jax_import(listen)
+    problems = {"compiled": 0, "loaded": 0}  # cvxpy problems, from jaxscp.cvxpy_cache's log
+
+    class Counter(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            for what in problems:
+                problems[what] += record.getMessage().startswith(f"cvxpy cache: {what}")
+
+    cache_log = logging.getLogger("jaxscp.cvxpy_cache")
+    cache_log.addHandler(Counter())
+    cache_log.setLevel(logging.DEBUG)
+    cache_log.propagate = False  # counted here, not printed
     from jaxscp.cli import main
 
     status = main(args)
     modules = {name: name in sys.modules for name in WATCHED}
-    report.write_text(json.dumps({"status": status, "events": events, "modules": modules}))
+    info = {"status": status, "events": events, "problems": problems, "modules": modules}
+    report.write_text(json.dumps(info))
     return status
 
 
@@ -159,6 +173,8 @@ def latency_rows(study: Path = NOMINAL_STUDY, repeats: int = 3) -> list[tuple]:
             compiled, hits = info["events"].get(_COMPILED, 0), info["events"].get(_CACHE_HIT, 0)
             rows.append((f"{name}_xla_programs_{label}", compiled, "programs", "", None))
             rows.append((f"{name}_xla_cache_hits_{label}", hits, "programs", "", None))
+            for what, count in info["problems"].items():
+                rows.append((f"{name}_cvxpy_{what}_{label}", count, "problems", "", None))
             if label == "cache_warm":
                 imports, modules = import_times(done.stderr), info["modules"]
         warm = f"{name}_process_s_cache_warm"
@@ -178,10 +194,11 @@ def _study_name(study: Path) -> str:
 
 
 def run_latency_bench(results_root: Path, repeats: int = 3) -> Path:
-    """Measure the nominal study's latency into results_root/bench/latency.csv; the folder."""
+    """Measure the nominal and the paper study's latency into results_root/bench/latency.csv;
+    the folder."""
     import pandas as pd
 
-    rows = latency_rows(NOMINAL_STUDY, repeats)
+    rows = latency_rows(NOMINAL_STUDY, repeats) + latency_rows(PAPER_STUDY, repeats)
     folder = Path(results_root) / "bench"
     folder.mkdir(parents=True, exist_ok=True)
     frame = pd.DataFrame(rows, columns=COLUMNS)

@@ -152,6 +152,17 @@ def test_latency_bench_writes_its_rows(tmp_path):
         assert values[f"nominal_process_s_{label}"] > solve > 0
         assert values[f"nominal_process_cpu_s_{label}"] > solve
         assert values[f"nominal_xla_programs_{label}"] == 0
+        assert values[f"paper_process_s_{label}"] > values[f"nominal_process_s_{label}"]
+    # One cvxpy problem for the nominal: compiled without the cache, loaded compiled with it.
+    assert values["nominal_cvxpy_compiled_cache_off"] == 1
+    assert values["nominal_cvxpy_loaded_cache_off"] == 0
+    assert values["nominal_cvxpy_compiled_cache_warm"] == 0
+    assert values["nominal_cvxpy_loaded_cache_warm"] == 1
+    # The paper study's own process: its nominal, the funnel SDP, the thesis's variant (the
+    # strategies' problems too when they fly here rather than in the background process).
+    assert values["paper_cvxpy_compiled_cache_warm"] == 0
+    assert values["paper_cvxpy_loaded_cache_warm"] >= 3
+    assert values["paper_cvxpy_compiled_cache_off"] >= 3
     assert 0 < values["nominal_imports_s"] < values["nominal_process_s_cache_warm"]
     assert values["nominal_loads_jax"] == 0 and values["nominal_loads_cvxpy"] == 1
     with_base = frame[frame["baseline"].notna()]
