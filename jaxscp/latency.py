@@ -159,9 +159,6 @@ def latency_rows(study: Path = NOMINAL_STUDY, repeats: int = 3) -> list[tuple]:
             rows.append((f"{name}_process_s_{label}", wall, "s", base, solve))
             rows.append((f"{name}_process_cpu_s_{label}", cpu, "s", base, solve))
         rows.append((base, solve, "s", "", None))
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "pass"], check=True)
-        rows.append(("python_start_s", time.perf_counter() - t0, "s", "", None))
 
         report = Path(tmp) / "report.json"
         imports: dict[str, float] = {}
@@ -198,7 +195,11 @@ def run_latency_bench(results_root: Path, repeats: int = 3) -> Path:
     the folder."""
     import pandas as pd
 
-    rows = latency_rows(NOMINAL_STUDY, repeats) + latency_rows(PAPER_STUDY, repeats)
+    rows = latency_rows(NOMINAL_STUDY, repeats)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "pass"], check=True)
+    rows.append(("python_start_s", time.perf_counter() - t0, "s", "", None, None))
+    rows += latency_rows(PAPER_STUDY, repeats)
     folder = Path(results_root) / "bench"
     folder.mkdir(parents=True, exist_ok=True)
     frame = pd.DataFrame(rows, columns=COLUMNS)
