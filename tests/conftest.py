@@ -54,6 +54,22 @@ def nominal(paper):
 
 
 @pytest.fixture
+def compilations(monkeypatch):
+    """The problems cvxpy's reduction chain is applied to (compiled) during the test."""
+    from cvxpy.reductions.solvers.solving_chain import SolvingChain
+
+    seen = []
+    original = SolvingChain.apply
+
+    def counting_apply(self, problem, verbose=False):
+        seen.append(problem)
+        return original(self, problem, verbose)
+
+    monkeypatch.setattr(SolvingChain, "apply", counting_apply)
+    return seen
+
+
+@pytest.fixture
 def rng():
     return np.random.default_rng(0)
 

@@ -11,7 +11,6 @@ from pathlib import Path
 import cvxpy as cp
 import numpy as np
 import pytest
-from cvxpy.reductions.solvers.solving_chain import SolvingChain
 
 from jaxscp import cvxpy_cache
 from jaxscp.scp import CANON_BACKEND, ConvexSubproblem, straight_line
@@ -25,20 +24,6 @@ def cache(tmp_path, monkeypatch):
     """A fresh cache folder for the test; returns the folder the files go to."""
     monkeypatch.setenv("JAXSCP_CACHE_DIR", str(tmp_path))
     return tmp_path / "cvxpy"
-
-
-@pytest.fixture
-def compilations(monkeypatch):
-    """The problems cvxpy's reduction chain is applied to (compiled) during the test."""
-    seen = []
-    original = SolvingChain.apply
-
-    def counting_apply(self, problem, verbose=False):
-        seen.append(problem)
-        return original(self, problem, verbose)
-
-    monkeypatch.setattr(SolvingChain, "apply", counting_apply)
-    return seen
 
 
 def _nominal_subproblem(paper, config=None) -> ConvexSubproblem:

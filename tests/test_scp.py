@@ -8,7 +8,6 @@ import dataclasses
 import cvxpy as cp
 import numpy as np
 import pytest
-from cvxpy.reductions.solvers.solving_chain import SolvingChain
 
 from jaxscp.scp import (
     ConvexSubproblem,
@@ -105,18 +104,10 @@ def test_subproblem_with_thrust_and_tilt_is_dpp(paper):
     assert sub.problem.is_dcp(dpp=True)
 
 
-def test_engine_compiles_once_and_reuses_the_problem(paper, monkeypatch):
+def test_engine_compiles_once_and_reuses_the_problem(paper, monkeypatch, compilations):
     """Every SCP iteration of two full solves goes through cvxpy's cached parametric program:
     the reduction chain is applied (a compilation) exactly once."""
     monkeypatch.setenv("JAXSCP_CACHE_DIR", "off")  # compiled here, not loaded compiled
-    compilations = []
-    original = SolvingChain.apply
-
-    def counting_apply(self, problem, verbose=False):
-        compilations.append(problem)
-        return original(self, problem, verbose)
-
-    monkeypatch.setattr(SolvingChain, "apply", counting_apply)
     engine = ScpEngine(paper.scenario, paper.scp)
     seg = nominal_segment(paper.scenario)
     first = engine.solve(seg)

@@ -144,10 +144,13 @@ class Flown:
 
 
 def wind_label(cfg: StrategiesConfig, scenario: Scenario) -> str:
+    """The section's wind as the tables and figures name it, e.g. '[0 1 0] drift'."""
     return "[" + " ".join(f"{w:g}" for w in cfg.wind) + f"] {scenario.wind_channel}"
 
 
-def figures(scenario: Scenario, cfg: StrategiesConfig, flights: dict[str, Flight]) -> dict:
+def figures(
+    scenario: Scenario, cfg: StrategiesConfig, flights: dict[str, Flight]
+) -> dict[str, bytes]:
     """The section's figures (file name -> PNG): every path together, then each strategy's
     beside the nominal's."""
     from jaxscp.plotting import flights_figure
