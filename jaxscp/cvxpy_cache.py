@@ -94,89 +94,70 @@ def fingerprint(
     problem: cp.Problem, *, solver: str, canon_backend: str | None, opts: dict | None
 ) -> str:
     """A digest of everything cvxpy's compilation of `problem` reads."""
-    walk = _Walk()
-    walk.tokens += [
-        FORMAT,
-        cp.__version__,
-        np.__version__,
-        scipy.__version__,
-        solver.upper(),
-        canon_backend,
-        walk.token(opts or {}),
-        type(problem.objective).__name__,
-    ]
-    walk.node(problem.objective.args[0])
-    for constraint in problem.constraints:
-        walk.node(constraint)
     # A Variable's, Parameter's or constraint's id stands for the rank of its creation among
     # the problem's objects: the digest is the same in any process, and still tells apart
     # problems built in another order.
-    rank = {i: r for r, i in enumerate(sorted(set(walk.ids)))}
-
-    def ranked(t: Any) -> Any:
-        if isinstance(t, _Id):
-            return ("id", rank[t.id])
-        return tuple(map(ranked, t)) if isinstance(t, tuple) else t
-
-    digest = hashlib.sha256()
-    for t in walk.tokens:
-        digest.update(repr(ranked(t)).encode())
-        digest.update(b"\0")
-    return digest.hexdigest()
-
-
-class _Id:
-    __slots__ = ("id",)
-
-    def __init__(self, id: int):
-        self.id = id
+    objects = [*problem.variables(), *problem.parameters(), *problem.constraints]
+    walk = _Walk({i: r for r, i in enumerate(sorted({o.id for o in objects}))})
+    walk.emit(FORMAT, cp.__version__, np.__version__, scipy.__version__, solver.upper())
+    walk.emit(canon_backend, walk.token(opts or {}), type(problem.objective).__name__)
+    walk.node(problem.objective.args[0])
+    for constraint in problem.constraints:
+        walk.node(constraint)
+    return walk.digest.hexdigest()
 
 
 class _Walk:
-    """The tokens of an expression tree, depth first."""
+    """An expression tree's description, depth first, fed to a SHA-256 digest. A node met
+    again (cvxpy trees share subexpressions) is a reference to its first visit."""
 
-    def __init__(self):
-        self.tokens: list[Any] = []
-        self.ids: list[int] = []
-        self.aliases: dict[tuple, int] = {}  # large constants' identities, numbered as met
+    def __init__(self, rank: dict[int, int]):
+        self.digest = hashlib.sha256()
+        self.rank = rank
+        self.seen: dict[int, int] = {}  # id(node) -> its number, in the order met
+        self.aliases: dict[tuple, int] = {}  # large constants' arrays, numbered as met
+
+    def emit(self, *parts: Any) -> None:
+        self.digest.update(repr(parts).encode())
+        self.digest.update(b"\0")
 
     def node(self, node: Expression | Constraint) -> None:
-        tokens = self.tokens
-        tokens += [type(node).__module__ + "." + type(node).__qualname__, tuple(node.shape)]
+        if id(node) in self.seen:
+            self.emit("ref", self.seen[id(node)])
+            return
+        self.seen[id(node)] = len(self.seen)
+        kind = (type(node).__module__ + "." + type(node).__qualname__, tuple(node.shape))
         if isinstance(node, Constraint):
-            tokens.append(self.identity(node.id))
-            data = node.get_data() or ()
-            tokens.append(self.token([_Id(d) if d is node.id else d for d in data]))
+            own = node.id  # get_data() holds the constraint's id (and e.g. an axis)
+            data = [("id", self.identity(d)) if d is own else d for d in node.get_data()]
+            self.emit(*kind, self.identity(node.id), self.token(data))
         elif isinstance(node, Constant):
             value = node.value
             if (value.nnz if sp.issparse(value) else np.size(value)) > _KEYED_BY_VALUE:
                 # cvxpy shares the canonicalisation of a large constant met twice only when
-                # it is the same object (or a copy of the same array)
+                # it is the same object (a node met again here) or a copy of the same array
                 source = getattr(node, "_value_source_id", None)
-                tokens += [self.alias(("node", id(node))), self.alias(("value", id(value)))]
-                tokens.append(self.alias(("source", source)))
-            tokens.append(self.token(value))
+                self.emit("arrays", self.alias(("value", id(value))), self.alias(source))
+            self.emit(*kind, self.token(value))
             return
         elif isinstance(node, Leaf):  # a Variable or Parameter: never its value
-            tokens += [self.identity(node.id), self.token(node.attributes)]
+            self.emit(*kind, self.identity(node.id), self.token(node.attributes))
             return
         else:
-            tokens.append(self.token(node.get_data()))
-        tokens.append(len(node.args))
+            self.emit(*kind, self.token(node.get_data()), len(node.args))
         for arg in node.args:
             self.node(arg)
 
-    def identity(self, id: int) -> _Id:
-        self.ids.append(id)
-        return _Id(id)
+    def identity(self, id: int) -> tuple[str, int]:
+        """A Variable's, Parameter's or constraint's id as its rank (one outside the problem's
+        lists, in a Variable's bounds say, numbered after them as met)."""
+        return ("rank", self.rank.setdefault(id, len(self.rank)))
 
-    def alias(self, key: tuple) -> tuple[str, int]:
+    def alias(self, key: Any) -> tuple[str, int]:
         return ("alias", self.aliases.setdefault(key, len(self.aliases)))
 
     def token(self, obj: Any) -> Any:
-        """A stable, hashable description of an atom's or leaf's datum."""
-        if isinstance(obj, _Id):
-            return self.identity(obj.id)
+        """A stable description of an atom's or leaf's datum."""
         if obj is None or isinstance(obj, (numbers.Number, str, np.generic)):
             return (type(obj).__name__, repr(obj))
         if isinstance(obj, np.ndarray):
@@ -196,7 +177,7 @@ class _Walk:
             return ("dict", *((repr(k), self.token(v)) for k, v in sorted(obj.items())))
         if isinstance(obj, Expression):
             self.node(obj)
-            return "expression"
+            return ("expression", self.seen[id(obj)])
         raise Unfingerprintable(f"no stable description of a {type(obj).__name__}")
 
 
