@@ -3,9 +3,10 @@
 cvxpy compiles a DPP problem (its reduction chain down to the solver's parametrised cone
 program) on the first solve; later solves only apply new Parameter values. For the receding
 strategies that compilation is most of a flight (one problem per horizon length, 0.1-0.2 s
-each against ~30 ms a solve), and it is the same in every run. `compiled` keeps the compiled
+each against ~10 ms a solve), and it is the same in every run. `compiled` keeps the compiled
 problem on disk under a fingerprint of the problem itself (its expression tree: atoms and
-their data, shapes, constants' values, leaves' attributes and creation order) and of the
+their data, shapes, constants' values, leaves' attributes and creation order, which nodes and
+large constants are shared) and of the
 cvxpy, numpy and scipy versions, the solver, the canonicalisation backend and the solver
 options: a hit is the problem a compilation makes, so every solve is the same bits, and a
 change to any of them is a miss. A file that cannot be read is a miss; a folder that cannot
