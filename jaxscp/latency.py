@@ -11,6 +11,9 @@ counting JAX's compilation events and `jaxscp.cvxpy_cache`'s log, gives the time
 importing (in all, and per heavy package) and how many XLA programs and cvxpy problems the
 study compiles (or loads compiled); whether it loaded JAX, dask, pandas or matplotlib is a
 row each. Rows go to RESULTS/bench/latency.csv in the columns of bench.csv.
+
+This module imports only the standard library until it writes the table, so the processes it
+instruments are the command's own.
 """
 
 from __future__ import annotations

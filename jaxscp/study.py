@@ -18,7 +18,7 @@ import threading
 import time
 import tomllib
 import warnings
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -387,11 +387,15 @@ def _write_results(study: Study, tmp: Path, options: RunOptions, resources: dict
         background = {}
         ahead = options.worker  # started before the study was loaded: already judged worth it
         for key, cfg in study.sections.items():
-            if key in PRECOMPUTED and (ahead is not None or options.background):
-                if ahead is None and not _worth_a_process(study):
-                    continue
-                worker, ahead = ahead or Worker(), None
-                background[key] = stack.enter_context(_Background(key, study, cfg, worker))
+            if key not in PRECOMPUTED:
+                continue
+            if ahead is not None:
+                worker, ahead = ahead, None
+            elif options.background and _worth_a_process(study.sections):
+                worker = Worker(SECTIONS[key])
+            else:
+                continue
+            background[key] = stack.enter_context(_Background(key, study, cfg, worker))
         engine = ScpEngine(study.scenario, study.scp)
         segment = nominal_segment(study.scenario)
         t0 = time.perf_counter()
@@ -453,11 +457,11 @@ def _write_results(study: Study, tmp: Path, options: RunOptions, resources: dict
     }
 
 
-def _worth_a_process(study: Study) -> bool:
-    """Whether a section's precompute pays for its own process: the study has other sections
-    to overlap it with, and a core is idle besides this process's (on busy cores the process
-    only adds its start)."""
-    return len(study.sections) > 1 and _cores_to_spare()
+def _worth_a_process(sections: Collection[str]) -> bool:
+    """Whether a section's precompute pays for its own process: the study has other
+    `sections` to overlap it with, and a core is idle besides this process's (on busy cores
+    the process only adds its start)."""
+    return len(sections) > 1 and _cores_to_spare()
 
 
 def _cores_to_spare() -> bool:
@@ -477,22 +481,22 @@ def start_worker(path: Path) -> Worker | None:
         return None
     sections = [key for key in SECTIONS if key in keys]
     ahead = [key for key in sections if key in PRECOMPUTED]
-    if len(sections) < 2 or not ahead or not _cores_to_spare():
+    if not ahead or not _worth_a_process(sections):
         return None
     return Worker(SECTIONS[ahead[0]]).start()
 
 
 class Worker:
-    """One spawned process (JAX is not fork-safe) for a section's precompute, importing
-    `module` (and `jaxscp.study`) as it starts. It starts at `start` or at the first
-    `submit`; `close` stops it if it is still busy, and waits for it."""
+    """One spawned process (JAX is not fork-safe) for a section's precompute, importing the
+    section's `module` as it starts. It starts at `start` or at the first `submit`; `close`
+    stops it if it is still busy, and waits for it."""
 
-    def __init__(self, module: str | None = None):
+    def __init__(self, module: str):
         self._pool = ProcessPoolExecutor(
             1,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=importlib.import_module,
-            initargs=(module or __name__,),
+            initargs=(module,),
         )
         self._futures: list[Future] = []
 

@@ -38,7 +38,7 @@ def test_flights_flown_in_the_background_write_the_same_folder(paper, tmp_path, 
     flown_here = []
     fly_all = section.fly_all
     monkeypatch.setattr(section, "fly_all", lambda *a: flown_here.append(1) or fly_all(*a))
-    monkeypatch.setattr(study_module, "_worth_a_process", lambda study: True)  # even if busy
+    monkeypatch.setattr(study_module, "_worth_a_process", lambda sections: True)  # even busy
     here = run_study(study, tmp_path / "one", RunOptions(progress=False))
     assert flown_here == [1]
     there = run_study(study, tmp_path / "two", RunOptions(progress=False, background=True))
